@@ -1,0 +1,1 @@
+"""USPilot inference service: intent router, planner, QA and the HTTP API around them."""

@@ -1,0 +1,48 @@
+"""Builds the configured backend once per process (invariant: heavy resources load once)."""
+
+from __future__ import annotations
+
+import threading
+
+import torch
+
+from server.llm.base import LLMBackend, ModelNotAvailableError
+from server.settings import LLMSettings
+
+_lock = threading.Lock()
+_loaded: dict[str, LLMBackend] = {}
+
+
+def load_backend(cfg: LLMSettings) -> LLMBackend:
+    """A fresh backend for ``cfg`` (use :func:`get_backend` to share one per process)."""
+    torch.set_num_threads(cfg.torch_threads)
+    if cfg.backend == "embedded":
+        from server.llm.embedded import ensure_converted, locate_gguf
+        from server.llm.hf_causal import HFCausalLM
+
+        gguf = locate_gguf(cfg.gguf_package, cfg.gguf_file)
+        return HFCausalLM(ensure_converted(gguf, cfg.cache_dir), name=f"embedded:{gguf.stem}",
+                          dtype=cfg.dtype, device=cfg.device, max_new_tokens=cfg.max_new_tokens,
+                          max_input_tokens=cfg.max_input_tokens)
+    if cfg.backend == "hf":
+        from server.llm.hf_causal import HFCausalLM
+
+        if cfg.model_path is None or not (cfg.model_path / "config.json").is_file():
+            raise ModelNotAvailableError(
+                f"USPILOT_LLM__MODEL_PATH={cfg.model_path} is not a Hugging Face checkpoint folder "
+                "(it needs config.json and weights; download one with `huggingface-cli download`)")
+        return HFCausalLM(cfg.model_path, name=f"hf:{cfg.model_path.name}", dtype=cfg.dtype, device=cfg.device,
+                          max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens)
+    from server.llm.openai_http import OpenAICompatibleLLM
+
+    return OpenAICompatibleLLM(cfg.openai_base_url, cfg.openai_model, cfg.openai_api_key, cfg.openai_timeout_s,
+                               cfg.max_new_tokens)
+
+
+def get_backend(cfg: LLMSettings) -> LLMBackend:
+    """The process-wide backend for ``cfg``, loaded on first use."""
+    key = cfg.model_dump_json()
+    with _lock:
+        if key not in _loaded:
+            _loaded[key] = load_backend(cfg)
+        return _loaded[key]
