@@ -121,7 +121,7 @@ class ApiGraph(BaseModel):
             raise ValueError(f"graph {self.graph_id!r} is invalid: {shown}{more}")
         return self
 
-    def model_post_init(self, __context: Any) -> None:
+    def model_post_init(self, context: Any, /) -> None:
         self._by_name = {api.name: api for api in self.apis}
         self._succ = {api.name: [] for api in self.apis}
         self._pred = {api.name: [] for api in self.apis}

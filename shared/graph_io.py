@@ -104,7 +104,7 @@ def _params_schema(node: dict[str, Any]) -> dict[str, Any]:
 
 
 def shipped_graphs_dir() -> Path:
-    """The project's ``graphs/`` folder, or ``$USPILOT_GRAPHS_DIR`` where a deployment keeps them elsewhere."""
+    """The project's ``graphs/`` folder, or ``$USPILOT_GRAPHS_DIR`` where a deployment keeps graphs."""
     override = os.environ.get(GRAPHS_DIR_ENV)
     if override:
         return Path(override)

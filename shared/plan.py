@@ -1,34 +1,24 @@
 """Plans and their validation against a graph.
 
-Invariant: nothing reaches the robot that the graph does not allow. The server calls :func:`ensure_valid`
-before XADD and the robot agent calls it again before it moves, so both ends share one definition.
+Invariant: nothing reaches the robot that the graph does not allow. The server (before XADD) and the robot
+agent (before it moves) both call :func:`ensure_valid`, so the two ends share one definition of "allowed".
 """
 
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from functools import partial
 from typing import Literal
 from uuid import uuid4
 
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, field_validator
 
 from shared.api_graph import ApiCall, ApiGraph
-from shared.version import SCHEMA_VERSION
+from shared.version import SCHEMA_VERSION, check_schema_version
 
 ViolationKind = Literal[
     "unknown_api", "bad_args", "edge_index", "edge_not_in_graph", "cycle", "graph_mismatch", "empty"
 ]
-
-
-def _utc_now() -> datetime:
-    return datetime.now(UTC)
-
-
-def check_schema_version(version: int) -> int:
-    """Refuse payloads of another contract version rather than half-understand them."""
-    if version != SCHEMA_VERSION:
-        raise ValueError(f"schema_version {version} is not supported (this side speaks {SCHEMA_VERSION})")
-    return version
 
 
 class Plan(BaseModel):
@@ -45,7 +35,7 @@ class Plan(BaseModel):
     steps: list[ApiCall] = Field(default_factory=list)
     edges: list[tuple[int, int]] = Field(default_factory=list)
     planner: str
-    created_at: AwareDatetime = Field(default_factory=_utc_now)
+    created_at: AwareDatetime = Field(default_factory=partial(datetime.now, UTC))
 
     _check_version = field_validator("schema_version")(check_schema_version)
 
@@ -159,7 +149,7 @@ def _find_cycle(n: int, edges: set[tuple[int, int]]) -> list[int]:
                 state[path.pop()] = 2
                 iters.pop()
             elif state[nxt] == 1:
-                return path[path.index(nxt) :] + [nxt]
+                return [*path[path.index(nxt) :], nxt]
             elif state[nxt] == 0:
                 state[nxt] = 1
                 path.append(nxt)

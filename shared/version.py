@@ -2,3 +2,10 @@
 
 # Bump on any incompatible change to a model in `shared`: both ends refuse entries of another version.
 SCHEMA_VERSION: int = 1
+
+
+def check_schema_version(version: int) -> int:
+    """Refuse payloads of another contract version rather than half-understand them (a field validator)."""
+    if version != SCHEMA_VERSION:
+        raise ValueError(f"schema_version {version} is not supported (this side speaks {SCHEMA_VERSION})")
+    return version

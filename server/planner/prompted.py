@@ -1,0 +1,99 @@
+"""The paper's "LLM+LLM" baseline planner.
+
+The LLM writes subtasks; then, for each subtask, it picks one API by log-likelihood among the graph's
+API names (so it can never name an API the graph lacks) and fills enumerated arguments the same way.
+Steps are ordered as the subtasks are. Nothing forces consecutive APIs to be joined by a graph edge,
+so the resulting plan is validated and its violations are reported: the robot never receives an
+invalid one. The trained LLMEG planner replaces this as the default later; this stays as a baseline.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from server.llm.base import LLMBackend
+from server.planner.subtasks import decompose
+from shared.api_graph import ApiCall, ApiGraph
+from shared.plan import Plan, chain_edges
+
+METHOD = "llm+llm-prompted"
+
+
+def api_catalogue(graph: ApiGraph) -> str:
+    """The scoring prefix: every API with its description, once per graph (its KV states are cached)."""
+    lines = [f"- {spec.name}: {spec.description}" for spec in graph.apis]
+    return ("These are the robot's APIs:\n" + "\n".join(lines) +
+            "\n\nFor each step, name the one API that performs it.\n")
+
+
+def _spoken(value: Any) -> str:
+    return " " + str(value).replace("_", " ")
+
+
+@dataclass
+class PlannerOutput:
+    plan: Plan
+    raw_subtasks: str
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class PromptedPlanner:
+    """LLM decomposition + per-subtask API choice by log-likelihood over the graph's API names."""
+
+    method = METHOD
+
+    def __init__(self, llm: LLMBackend, graph: ApiGraph, *, max_subtasks: int, subtask_tokens: int) -> None:
+        self.llm = llm
+        self.graph = graph
+        self.max_subtasks = max_subtasks
+        self.subtask_tokens = subtask_tokens
+        self._catalogue = api_catalogue(graph)
+        self._names = graph.names()
+
+    def choose_api(self, request: str, subtask: str) -> str:
+        scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAPI:",
+                                [" " + n for n in self._names], prefix=self._catalogue)
+        return self._names[max(range(len(scores)), key=scores.__getitem__)]
+
+    def fill_args(self, request: str, subtask: str, api: str) -> dict[str, Any]:
+        """Arguments for ``api``: enumerated values chosen by likelihood, defaults for the rest.
+
+        A required number without a default gets the middle of its range, which the schema admits;
+        reading numbers out of the request is left to the trained planner.
+        """
+        schema = self.graph.spec(api).params
+        required = set(schema.get("required", []))
+        args: dict[str, Any] = {}
+        for name, prop in schema.get("properties", {}).items():
+            if "enum" in prop:
+                values = prop["enum"]
+                scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAPI: {api}\n{name}:",
+                                        [_spoken(v) for v in values], prefix=self._catalogue)
+                args[name] = values[max(range(len(values)), key=scores.__getitem__)]
+            elif "default" in prop:
+                args[name] = prop["default"]
+            elif name in required and "minimum" in prop and "maximum" in prop:
+                mid = (prop["minimum"] + prop["maximum"]) / 2
+                args[name] = int(mid) if prop.get("type") == "integer" else mid
+        return args
+
+    def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
+        import time
+
+        t0 = time.perf_counter()
+        subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks,
+                                  max_new_tokens=self.subtask_tokens, adapter=adapter)
+        t1 = time.perf_counter()
+        steps: list[ApiCall] = []
+        for subtask in subtasks:
+            api = self.choose_api(request, subtask)
+            call = ApiCall(api=api, args=self.fill_args(request, subtask, api))
+            if steps and steps[-1] == call:
+                continue  # two subtasks that map to the same call are one step
+            steps.append(call)
+        t2 = time.perf_counter()
+        plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=subtasks, steps=steps,
+                    edges=chain_edges(len(steps)), planner=METHOD)
+        return PlannerOutput(plan=plan, raw_subtasks=raw,
+                             timings_ms={"decompose": (t1 - t0) * 1e3, "select": (t2 - t1) * 1e3})

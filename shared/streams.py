@@ -1,0 +1,250 @@
+"""Redis stream names and the envelopes carried on them.
+
+No redis import here: entries are encoded to and decoded from plain field dicts, so the contract stays
+testable and installable without a client library. This is the one place stream names are derived.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from functools import partial
+from typing import Annotated, Literal
+from uuid import uuid4
+
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from shared.errors import EnvelopeError
+from shared.plan import Plan
+from shared.version import SCHEMA_VERSION, check_schema_version
+
+# Redis allows far bigger entries; a command plan or a telemetry sample is a few KiB. Anything near this
+# size is a bug or an attack, and is refused before it is parsed.
+MAX_ENTRY_BYTES = 1024 * 1024
+
+# Conservative on purpose: these end up in Redis keys and in SCAN patterns, where ':' separates parts and
+# '*', '?', '[' are glob characters.
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}$")
+
+
+def _check_id(what: str, value: str) -> str:
+    if not isinstance(value, str) or not _ID_RE.fullmatch(value):
+        raise ValueError(
+            f"invalid {what} {value!r}: use 1-64 letters, digits, '_', '.' or '-', starting with a letter "
+            "or digit (no ':' or whitespace)"
+        )
+    return value
+
+
+@dataclass(frozen=True)
+class StreamNames:
+    """The Redis stream keys of one robot: ``{prefix}:{robot_id}:{kind}``."""
+
+    robot_id: str
+    prefix: str = "uspilot"
+
+    def __post_init__(self) -> None:
+        _check_id("robot_id", self.robot_id)
+        _check_id("stream prefix", self.prefix)
+
+    @classmethod
+    def for_robot(cls, robot_id: str, prefix: str = "uspilot") -> StreamNames:
+        return cls(robot_id=robot_id, prefix=prefix)
+
+    def _key(self, kind: str) -> str:
+        return f"{self.prefix}:{self.robot_id}:{kind}"
+
+    @property
+    def commands(self) -> str:
+        """Plans to execute (CommandEnvelope), read by the agent's consumer group."""
+        return self._key("commands")
+
+    @property
+    def control(self) -> str:
+        """Live control (ControlEnvelope), read by the agent every control cycle."""
+        return self._key("control")
+
+    @property
+    def events(self) -> str:
+        """Step progress (StepEventEnvelope), written by the agent."""
+        return self._key("events")
+
+    @property
+    def telemetry(self) -> str:
+        """Force and pose samples (TelemetryEnvelope), written by the agent."""
+        return self._key("telemetry")
+
+    @property
+    def heartbeat(self) -> str:
+        """Liveness of server and agent (HeartbeatEnvelope)."""
+        return self._key("heartbeat")
+
+    @property
+    def audit(self) -> str:
+        """Copies of what was accepted or refused, for later review."""
+        return self._key("audit")
+
+    def all(self) -> tuple[str, ...]:
+        """Every stream key of this robot, e.g. to trim or delete them together."""
+        return (self.commands, self.control, self.events, self.telemetry, self.heartbeat, self.audit)
+
+
+class _EnvelopeBase(BaseModel):
+    """Fields every entry carries; NaN/inf are refused because JSON cannot carry them faithfully."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    schema_version: int = SCHEMA_VERSION
+    sent_at: AwareDatetime = Field(default_factory=partial(datetime.now, UTC))
+    robot_id: str
+
+    _check_version = field_validator("schema_version")(check_schema_version)
+
+    @field_validator("robot_id")
+    @classmethod
+    def _check_robot_id(cls, robot_id: str) -> str:
+        return _check_id("robot_id", robot_id)
+
+
+class CommandEnvelope(_EnvelopeBase):
+    """A plan for the agent to run; the idempotency key lets it refuse to run the same command twice."""
+
+    kind: Literal["command"] = "command"
+    idempotency_key: str = Field(min_length=1, max_length=200)
+    plan: Plan
+
+
+ControlAction = Literal["interrupt", "continue", "increase_force", "decrease_force", "estop"]
+_FORCE_ACTIONS = frozenset({"increase_force", "decrease_force"})
+
+
+class ControlEnvelope(_EnvelopeBase):
+    """A live control command; force changes are relative, the agent clamps to its own absolute limits."""
+
+    kind: Literal["control"] = "control"
+    action: ControlAction
+    delta_n: float | None = Field(default=None, gt=0)
+    reason: str = ""
+    command_id: str = Field(default_factory=lambda: uuid4().hex, min_length=1)
+
+    @model_validator(mode="after")
+    def _delta_matches_action(self) -> ControlEnvelope:
+        if self.action in _FORCE_ACTIONS and self.delta_n is None:
+            raise ValueError(f"{self.action} needs delta_n (newtons, > 0)")
+        if self.action not in _FORCE_ACTIONS and self.delta_n is not None:
+            raise ValueError(f"{self.action} takes no delta_n")
+        return self
+
+
+Vec3 = tuple[float, float, float]
+
+
+class TelemetryEnvelope(_EnvelopeBase):
+    """One force/pose sample; images travel separately and are referenced by ``frame_id``."""
+
+    kind: Literal["telemetry"] = "telemetry"
+    t: float = Field(ge=0)  # seconds of monotonic (sim) time
+    force_n: Vec3
+    torque_nm: Vec3
+    setpoint_n: float
+    tcp_pose: list[float] = Field(min_length=7, max_length=7)  # x, y, z, qw, qx, qy, qz
+    plan_id: str | None = None
+    step_index: int | None = None
+    frame_id: str | None = None
+
+
+class HeartbeatEnvelope(_EnvelopeBase):
+    """Liveness of one side; ``seq`` lets the peer see missed beats and restarts (it starts again at 0)."""
+
+    kind: Literal["heartbeat"] = "heartbeat"
+    source: Literal["server", "agent"]
+    seq: int = Field(ge=0)
+    state: str = "ok"
+
+
+StepStatus = Literal["accepted", "started", "completed", "failed", "interrupted", "skipped", "rejected"]
+
+
+class StepEventEnvelope(_EnvelopeBase):
+    """Progress of one step of one command, written by the agent."""
+
+    kind: Literal["step_event"] = "step_event"
+    plan_id: str
+    idempotency_key: str = Field(min_length=1)
+    step_index: int = Field(ge=0)
+    api: str
+    status: StepStatus
+    detail: str = ""
+
+
+Envelope = Annotated[
+    CommandEnvelope | ControlEnvelope | TelemetryEnvelope | HeartbeatEnvelope | StepEventEnvelope,
+    Field(discriminator="kind"),
+]
+_ENVELOPE_TYPES = (CommandEnvelope, ControlEnvelope, TelemetryEnvelope, HeartbeatEnvelope, StepEventEnvelope)
+ENVELOPE_KINDS: frozenset[str] = frozenset(t.model_fields["kind"].default for t in _ENVELOPE_TYPES)
+_ENVELOPE_ADAPTER: TypeAdapter[Envelope] = TypeAdapter(Envelope)
+
+
+def encode_entry(env: Envelope) -> dict[str, str]:
+    """Fields for XADD: the version and kind stay readable without parsing the body."""
+    return {"v": str(SCHEMA_VERSION), "kind": env.kind, "body": env.model_dump_json()}
+
+
+def decode_entry(fields: Mapping[bytes | str, bytes | str]) -> Envelope:
+    """Parse fields read back from a stream; anything doubtful raises EnvelopeError, never acts."""
+    text = {_text(k, "field name"): v for k, v in fields.items()}
+    missing = [name for name in ("v", "kind", "body") if name not in text]
+    if missing:
+        raise EnvelopeError(f"stream entry lacks field(s) {missing}; it has {sorted(text)}")
+    body = text["body"]
+    if not isinstance(body, bytes | str):
+        raise EnvelopeError(f"stream entry body must be bytes or str, not {type(body).__name__}")
+    size = len(body) if isinstance(body, bytes) else len(body.encode("utf-8"))
+    if size > MAX_ENTRY_BYTES:
+        raise EnvelopeError(f"stream entry body is {size} bytes, over the {MAX_ENTRY_BYTES}-byte limit")
+    version = _text(text["v"], "field 'v'")
+    if version != str(SCHEMA_VERSION):
+        raise EnvelopeError(f"stream entry has schema version {version!r}; this side speaks {SCHEMA_VERSION}")
+    kind = _text(text["kind"], "field 'kind'")
+    if kind not in ENVELOPE_KINDS:
+        raise EnvelopeError(f"stream entry has unknown kind {kind!r}; known: {sorted(ENVELOPE_KINDS)}")
+    try:
+        env = _ENVELOPE_ADAPTER.validate_json(body)
+    except ValidationError as exc:
+        raise EnvelopeError(f"stream entry of kind {kind!r} has an invalid body: {_summary(exc)}") from None
+    if env.kind != kind:
+        raise EnvelopeError(f"stream entry says kind {kind!r} but its body is a {env.kind!r} envelope")
+    return env
+
+
+def _text(value: object, what: str) -> str:
+    if isinstance(value, str):
+        return value
+    if isinstance(value, bytes):
+        try:
+            return value.decode("utf-8")
+        except UnicodeDecodeError:
+            raise EnvelopeError(f"stream entry {what} is not UTF-8") from None
+    raise EnvelopeError(f"stream entry {what} must be bytes or str, not {type(value).__name__}")
+
+
+def _summary(exc: ValidationError) -> str:
+    """A short, input-free description: bodies can be large and must not flood logs."""
+    errors = exc.errors(include_url=False, include_input=False)
+    if errors and errors[0]["type"] == "json_invalid":
+        return "not valid JSON"
+    parts = [f"{'.'.join(str(p) for p in e['loc']) or '<root>'}: {e['msg']}" for e in errors[:5]]
+    more = f" (and {len(errors) - 5} more)" if len(errors) > 5 else ""
+    return "; ".join(parts) + more
