@@ -20,15 +20,17 @@ from shared.plan import Plan, chain_edges
 METHOD = "llm+llm-prompted"
 
 
+def _spoken(value: Any) -> str:
+    """An identifier as words ("change_probe" → " change probe"): small models score words far better
+    than snake_case (5 of 12 hand-written steps mapped right versus 2 on the embedded model)."""
+    return " " + str(value).replace("_", " ")
+
+
 def api_catalogue(graph: ApiGraph) -> str:
     """The scoring prefix: every API with its description, once per graph (its KV states are cached)."""
-    lines = [f"- {spec.name}: {spec.description}" for spec in graph.apis]
-    return ("These are the robot's APIs:\n" + "\n".join(lines) +
-            "\n\nFor each step, name the one API that performs it.\n")
-
-
-def _spoken(value: Any) -> str:
-    return " " + str(value).replace("_", " ")
+    lines = [f"-{_spoken(spec.name)}: {spec.description}" for spec in graph.apis]
+    return ("These are the robot's actions:\n" + "\n".join(lines) +
+            "\n\nFor each step, name the one action that performs it.\n")
 
 
 @dataclass
@@ -52,8 +54,8 @@ class PromptedPlanner:
         self._names = graph.names()
 
     def choose_api(self, request: str, subtask: str) -> str:
-        scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAPI:",
-                                [" " + n for n in self._names], prefix=self._catalogue)
+        scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAction:",
+                                [_spoken(n) for n in self._names], prefix=self._catalogue)
         return self._names[max(range(len(scores)), key=scores.__getitem__)]
 
     def fill_args(self, request: str, subtask: str, api: str) -> dict[str, Any]:
@@ -68,7 +70,7 @@ class PromptedPlanner:
         for name, prop in schema.get("properties", {}).items():
             if "enum" in prop:
                 values = prop["enum"]
-                scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAPI: {api}\n{name}:",
+                scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAction:{_spoken(api)}\n{_spoken(name).strip()}:",
                                         [_spoken(v) for v in values], prefix=self._catalogue)
                 args[name] = values[max(range(len(values)), key=scores.__getitem__)]
             elif "default" in prop:

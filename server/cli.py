@@ -1,0 +1,167 @@
+"""The ``uspilot`` command line.
+
+``route`` and ``plan`` print one JSON object (or one per input line with ``--file``): other tools parse
+this output, so it carries nothing else on stdout. Errors go to stderr with a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
+
+app = typer.Typer(help="USPilot: robotic ultrasound assistant (router, planner, QA, robot link).",
+                  no_args_is_help=True, pretty_exceptions_enable=False)
+bench_app = typer.Typer(help="Benchmarks that print their figures (ratios, percentiles).", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+EXIT_BAD_INPUT = 2
+EXIT_UNAVAILABLE = 3
+
+TextArg = Annotated[str | None, typer.Argument(help="The request text.")]
+FileOpt = Annotated[Path | None, typer.Option("--file", "-f", help='JSONL file, one {"text": ...} a line.')]
+
+
+def _fail(message: str, code: int = EXIT_BAD_INPUT) -> None:
+    typer.echo(f"uspilot: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _read_texts(text: str | None, file: Path | None) -> list[str]:
+    """All request texts, checked before any model work so bad input never yields partial output."""
+    from server.services import RequestTextError, check_request_text
+
+    if (text is None) == (file is None):
+        _fail("give either TEXT or --file F.jsonl")
+    if text is not None:
+        raw = [(None, text)]
+    else:
+        try:
+            lines = file.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            _fail(f"cannot read {file}: {exc}")
+        raw = []
+        for number, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError as exc:
+                _fail(f"{file}:{number}: not JSON ({exc.msg})")
+            if not isinstance(obj, dict) or "text" not in obj:
+                _fail(f'{file}:{number}: expected an object with a "text" field')
+            raw.append((number, obj["text"]))
+        if not raw:
+            _fail(f"{file} holds no requests")
+    texts = []
+    for number, value in raw:
+        try:
+            texts.append(check_request_text(value))
+        except RequestTextError as exc:
+            _fail(f"{file}:{number}: {exc}" if number else str(exc))
+    return texts
+
+
+def _services():  # type: ignore[no-untyped-def]
+    from server.llm.base import ModelNotAvailableError
+    from server.services import build_services
+    from server.settings import get_settings
+
+    try:
+        return build_services(get_settings())
+    except ModelNotAvailableError as exc:
+        _fail(str(exc), EXIT_UNAVAILABLE)
+
+
+def _emit(obj: dict) -> None:
+    sys.stdout.write(json.dumps(obj, ensure_ascii=False) + "\n")
+    sys.stdout.flush()
+
+
+@app.command()
+def route(text: TextArg = None, file: FileOpt = None) -> None:
+    """Classify requests as a question (qa) or a robot command (robot)."""
+    texts = _read_texts(text, file)
+    services = _services()
+    for t in texts:
+        _emit(services.router.route(t).model_dump(mode="json"))
+
+
+@app.command()
+def plan(text: TextArg = None, file: FileOpt = None) -> None:
+    """Route requests and plan a validated API chain for commands."""
+    texts = _read_texts(text, file)
+    services = _services()
+    for t in texts:
+        _emit(services.plan(t).to_json())
+
+
+@app.command()
+def answer(text: TextArg = None, file: FileOpt = None) -> None:
+    """Answer questions with the QA model."""
+    texts = _read_texts(text, file)
+    services = _services()
+    for t in texts:
+        _emit(services.qa.answer(t).model_dump(mode="json"))
+
+
+@app.command()
+def serve(host: Annotated[str | None, typer.Option(help="Bind address (settings: USPILOT_HOST).")] = None,
+          port: Annotated[int | None, typer.Option(help="Port (settings: USPILOT_PORT).")] = None) -> None:
+    """Run the HTTP service (model loads once at start-up)."""
+    import uvicorn
+
+    from server.api.app import create_app
+    from server.settings import get_settings
+
+    settings = get_settings()
+    uvicorn.run(create_app(settings), host=host or settings.host, port=port or settings.port, log_level="info")
+
+
+@app.command()
+def demo(port: Annotated[int, typer.Option(help="Port for the demo server; 0 picks a free one.")] = 0) -> None:
+    """Start Redis (if none answers) and the server, send sample requests over HTTP, print the answers."""
+    from server.demo import run_demo
+
+    raise typer.Exit(run_demo(port))
+
+
+@app.command("graph")
+def graph_check(path: Annotated[Path, typer.Argument(help="Graph JSON (ours or GNN4TaskPlan graph_desc.json).")]
+                ) -> None:
+    """Load and validate an API graph file; print its size."""
+    from pydantic import ValidationError
+
+    from shared.errors import GraphFormatError
+    from shared.graph_io import load_graph
+
+    try:
+        graph = load_graph(path)
+    except (GraphFormatError, ValidationError) as exc:
+        _fail(str(exc))
+    _emit({"graph_id": graph.graph_id, "apis": len(graph.apis), "edges": len(graph.edges)})
+
+
+@bench_app.command("llm")
+def bench_llm(
+    out: Annotated[Path | None, typer.Option(help="Also write the figures as JSON here.")] = None,
+    repeats: Annotated[int, typer.Option(min=1, help="Timed repeats per measurement.")] = 3,
+) -> None:
+    """Model load (cold/cached), forward latency at batch 1/8/32 and tokens/s, in fp32 and bf16."""
+    from server.bench.llm import run_llm_bench
+
+    report = run_llm_bench(repeats=repeats)
+    if out:
+        out.write_text(json.dumps(report, indent=2))
+    _emit(report)
+
+
+if __name__ == "__main__":
+    app()

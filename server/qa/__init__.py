@@ -1,0 +1,1 @@
+"""Question answering for clinicians and patients."""

@@ -1,0 +1,112 @@
+"""The understanding pipeline, built once per process and shared by the HTTP app and the CLI.
+
+Keeping construction in one place means the CLI prints exactly what the service would answer.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from server.llm import LLMBackend, get_backend
+from server.planner.prompted import PromptedPlanner
+from server.qa.base_answer import BaseModelQA
+from server.router.prompted import PromptedRouter
+from server.settings import MAX_REQUEST_CHARS, Settings
+from shared.api_graph import ApiGraph
+from shared.graph_io import load_shipped_graph
+from shared.plan import Plan, PlanViolation, validate_plan
+from shared.routing import Answer, Intent, RouteResult
+
+
+class RequestTextError(ValueError):
+    """A request text the service refuses; ``too_long`` tells the HTTP edge to answer 413, not 422."""
+
+    def __init__(self, message: str, *, too_long: bool = False) -> None:
+        super().__init__(message)
+        self.too_long = too_long
+
+
+def check_request_text(text: object) -> str:
+    """The stripped text, or a clear error for empty, non-string or over-long input."""
+    if not isinstance(text, str):
+        raise RequestTextError(f"'text' must be a string, got {type(text).__name__}")
+    stripped = text.strip()
+    if not stripped:
+        raise RequestTextError("'text' is empty")
+    if len(stripped) > MAX_REQUEST_CHARS:
+        raise RequestTextError(f"'text' has {len(stripped)} characters; the limit is {MAX_REQUEST_CHARS}",
+                               too_long=True)
+    return stripped
+
+
+@dataclass
+class PlanResult:
+    """What /plan and ``uspilot plan`` return: the route decision and, for commands, a checked plan."""
+
+    route: RouteResult
+    plan: Plan
+    violations: list[PlanViolation]
+    raw_subtasks: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def valid(self) -> bool:
+        return not self.violations
+
+    def to_json(self) -> dict:
+        plan = self.plan
+        return {
+            "intent": self.route.intent.value, "scores": self.route.scores, "route_method": self.route.method,
+            "plan_id": plan.plan_id, "graph_id": plan.graph_id, "planner": plan.planner,
+            "subtasks": plan.subtasks, "steps": [s.model_dump() for s in plan.steps],
+            "edges": [list(e) for e in plan.edges], "valid": self.valid,
+            "violations": [v.model_dump() for v in self.violations],
+            "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()},
+        }
+
+
+@dataclass
+class Services:
+    settings: Settings
+    llm: LLMBackend
+    graph: ApiGraph
+    router: PromptedRouter
+    planner: PromptedPlanner
+    qa: BaseModelQA
+
+    def route(self, text: str) -> RouteResult:
+        return self.router.route(check_request_text(text))
+
+    def answer(self, text: str) -> Answer:
+        return self.qa.answer(check_request_text(text))
+
+    def plan(self, text: str) -> PlanResult:
+        """Route, then (for commands) decompose, select and validate. Questions get an empty plan."""
+        text = check_request_text(text)
+        t0 = time.perf_counter()
+        route = self.router.route(text)
+        timings = {"route": (time.perf_counter() - t0) * 1e3}
+        if route.intent != Intent.robot:
+            plan = Plan(request=text, graph_id=self.graph.graph_id, intent=Intent.qa.value,
+                        planner=self.planner.method)
+            return PlanResult(route=route, plan=plan, violations=[], timings_ms=timings)
+        out = self.planner.plan(text)
+        timings.update(out.timings_ms)
+        t1 = time.perf_counter()
+        violations = validate_plan(out.plan, self.graph)
+        timings["validate"] = (time.perf_counter() - t1) * 1e3
+        return PlanResult(route=route, plan=out.plan, violations=violations, raw_subtasks=out.raw_subtasks,
+                          timings_ms=timings)
+
+
+def build_services(settings: Settings) -> Services:
+    """Load the model (once per process) and the graph, and wire the prompted baselines to them."""
+    llm = get_backend(settings.llm)
+    graph = load_shipped_graph(settings.planner.graph)
+    return Services(
+        settings=settings, llm=llm, graph=graph, router=PromptedRouter(llm),
+        planner=PromptedPlanner(llm, graph, max_subtasks=settings.planner.max_subtasks,
+                                subtask_tokens=settings.planner.subtask_tokens),
+        qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens),
+    )
