@@ -1,0 +1,81 @@
+"""The prompted baselines on the real embedded model: router, subtask parsing, LLM+LLM planner, QA."""
+
+from __future__ import annotations
+
+import pytest
+
+from server.planner.subtasks import decomposition_prompt, parse_subtasks
+from server.services import RequestTextError, Services, check_request_text
+from shared.plan import validate_plan
+from shared.routing import Intent
+
+
+def test_parse_subtasks_in_the_papers_format() -> None:
+    text = ("Step 1. Change the ultrasound probe to curvilinear probe. Step 2. Use camera to detect the spleen "
+            "area. Step 3. Execute robotic scanning. Step 4. Done. Step 5. never reached")
+    assert parse_subtasks(text, limit=10) == [
+        "Change the ultrasound probe to curvilinear probe.", "Use camera to detect the spleen area.",
+        "Execute robotic scanning."]
+    assert parse_subtasks(text, limit=2) == parse_subtasks(text, limit=10)[:2]
+    assert parse_subtasks("Interrupt the robot", limit=5) == ["Interrupt the robot"]
+    assert parse_subtasks("Step 1. Done", limit=5) == []
+
+
+def test_decomposition_prompt_ends_inside_the_first_step() -> None:
+    prompt = decomposition_prompt("  Scan the kidney  ")
+    assert prompt.endswith("Request: Scan the kidney\nSteps: Step 1.")
+
+
+def test_request_text_bounds() -> None:
+    assert check_request_text("  scan  ") == "scan"
+    with pytest.raises(RequestTextError, match="empty"):
+        check_request_text(" \n ")
+    with pytest.raises(RequestTextError) as info:
+        check_request_text("x" * 4001)
+    assert info.value.too_long
+    with pytest.raises(RequestTextError, match="string"):
+        check_request_text(42)
+
+
+@pytest.mark.model
+def test_router_scores_are_a_distribution(services: Services) -> None:
+    result = services.route("Please examine my thyroid")
+    assert set(result.scores) == {"qa", "robot"}
+    assert sum(result.scores.values()) == pytest.approx(1.0, abs=1e-4)
+    assert result.intent.value == max(result.scores, key=result.scores.get)
+    assert result.method == "zero-shot-prompted"
+
+
+@pytest.mark.model
+def test_router_separates_a_plain_question_from_a_scan_command(services: Services) -> None:
+    assert services.route("What is the capital of France?").intent == Intent.qa
+    assert services.route("Scan the patient's liver").intent == Intent.robot
+
+
+@pytest.mark.model
+def test_planner_only_emits_apis_and_arguments_of_the_graph(services: Services) -> None:
+    out = services.planner.plan("Scan the patient's liver and send the report to hepatology.")
+    plan = out.plan
+    assert out.raw_subtasks.startswith("Step 1.")
+    assert plan.subtasks and plan.steps
+    assert len(plan.steps) <= len(plan.subtasks)
+    kinds = {v.kind for v in validate_plan(plan, services.graph)}
+    # API choice is constrained to graph names and arguments to their schemas, so only the ordering
+    # (which this baseline does not constrain) can be wrong.
+    assert kinds <= {"edge_not_in_graph"}
+    assert plan.edges == [(i, i + 1) for i in range(len(plan.steps) - 1)]
+    assert plan.planner == "llm+llm-prompted"
+
+
+@pytest.mark.model
+def test_a_question_gets_an_empty_plan(services: Services) -> None:
+    result = services.plan("What is the capital of France?")
+    assert result.route.intent == Intent.qa
+    assert result.plan.steps == [] and result.plan.edges == [] and result.valid
+
+
+@pytest.mark.model
+def test_qa_baseline_answers(services: Services) -> None:
+    answer = services.answer("What organ does a gallbladder ultrasound look at?")
+    assert len(answer.text.split()) >= 5
+    assert answer.adapter == "base" and answer.method == "base-model"

@@ -1,0 +1,64 @@
+"""The HTTP service against the real model and the real Redis: answers, and 4xx for bad input."""
+
+from __future__ import annotations
+
+import pytest
+from fastapi.testclient import TestClient
+
+pytestmark = pytest.mark.model
+
+
+def test_health_reports_model_graph_and_redis(client: TestClient) -> None:
+    body = client.get("/health").json()
+    assert body["status"] == "ok" and body["redis"] is True
+    assert body["model"].startswith("embedded:SmolLM2")
+    assert body["graph_id"] == "ultrasound"
+    assert body["methods"] == {"route": "zero-shot-prompted", "plan": "llm+llm-prompted", "answer": "base-model"}
+
+
+def test_route_endpoint(client: TestClient) -> None:
+    resp = client.post("/route", json={"text": "What is the capital of France?"})
+    assert resp.status_code == 200
+    body = resp.json()
+    assert body["intent"] == "qa" and set(body["scores"]) == {"qa", "robot"}
+    assert body["timings_ms"]["route"] > 0
+
+
+def test_plan_endpoint_for_a_command(client: TestClient) -> None:
+    body = client.post("/plan", json={"text": "Scan the patient's kidney"}).json()
+    assert body["intent"] == "robot"
+    assert body["steps"] and all(set(s) == {"api", "args"} for s in body["steps"])
+    assert body["edges"] == [[i, i + 1] for i in range(len(body["steps"]) - 1)]
+    assert body["valid"] == (body["violations"] == [])
+    assert {"route", "decompose", "select", "validate"} <= set(body["timings_ms"])
+
+
+def test_plan_endpoint_for_a_question_has_no_steps(client: TestClient) -> None:
+    body = client.post("/plan", json={"text": "What is the capital of France?"}).json()
+    assert body["intent"] == "qa" and body["steps"] == [] and body["edges"] == []
+
+
+def test_answer_endpoint(client: TestClient) -> None:
+    body = client.post("/answer", json={"text": "What is an ultrasound gel for?"}).json()
+    assert body["text"] and body["method"] == "base-model"
+
+
+@pytest.mark.parametrize("path", ["/route", "/plan", "/answer"])
+def test_bad_input_is_a_4xx_with_a_reason(client: TestClient, path: str) -> None:
+    empty = client.post(path, json={"text": "   "})
+    assert empty.status_code == 422 and "empty" in empty.json()["detail"]
+    long = client.post(path, json={"text": "x" * 4001})
+    assert long.status_code == 413 and "4000" in long.json()["detail"]
+    not_json = client.post(path, content=b"scan my liver", headers={"content-type": "application/json"})
+    assert not_json.status_code == 422
+    missing = client.post(path, json={"query": "scan"})
+    assert missing.status_code == 422 and missing.json()["detail"][0]["loc"] == ["body", "text"]
+    wrong_type = client.post(path, json={"text": 12})
+    assert wrong_type.status_code == 422
+    huge = client.post(path, content=b"{" + b" " * 70_000 + b"}", headers={"content-type": "application/json"})
+    assert huge.status_code == 413
+
+
+def test_openapi_documents_the_endpoints(client: TestClient) -> None:
+    paths = client.get("/openapi.json").json()["paths"]
+    assert {"/route", "/plan", "/answer", "/health"} <= set(paths)
