@@ -17,7 +17,7 @@ from shared.api_graph import ApiCall, ApiGraph
 from shared.version import SCHEMA_VERSION, check_schema_version
 
 ViolationKind = Literal[
-    "unknown_api", "bad_args", "edge_index", "edge_not_in_graph", "cycle", "graph_mismatch", "empty"
+    "unknown_api", "bad_args", "edge_index", "edge_not_in_graph", "cycle", "graph_mismatch", "empty", "order"
 ]
 
 
@@ -111,6 +111,8 @@ def validate_plan(plan: Plan, graph: ApiGraph) -> list[PlanViolation]:
                     f"{graph.graph_id!r}",
                 )
             )
+    if plan.intent == "robot":
+        out.extend(_order_violations(n, usable))
     cycle = _find_cycle(n, usable)
     if cycle:
         out.append(
@@ -120,6 +122,20 @@ def validate_plan(plan: Plan, graph: ApiGraph) -> list[PlanViolation]:
                 message="steps form a cycle: " + " -> ".join(str(i) for i in cycle),
             )
         )
+    return out
+
+
+def _order_violations(n: int, edges: set[tuple[int, int]]) -> list[PlanViolation]:
+    """The robot runs steps in list order, so every dependency edge must point forward and every step
+    after the first must follow some earlier step; otherwise the list order could break the graph even
+    though each edge on its own is allowed (e.g. [execute_robot, change_probe] with no edges)."""
+    out = [PlanViolation(kind="order", step=dst,
+                         message=f"edge ({src}, {dst}) points backwards: steps run in list order")
+           for src, dst in sorted(edges) if src > dst]
+    joined = {dst for src, dst in edges if src < dst}
+    out.extend(PlanViolation(kind="order", step=k,
+                             message=f"step {k} follows no earlier step, so the graph does not allow it here")
+               for k in range(1, n) if k not in joined)
     return out
 
 

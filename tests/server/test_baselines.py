@@ -48,8 +48,11 @@ def test_router_scores_are_a_distribution(services: Services) -> None:
 
 @pytest.mark.model
 def test_router_separates_a_plain_question_from_a_scan_command(services: Services) -> None:
-    assert services.route("What is the capital of France?").intent == Intent.qa
-    assert services.route("Scan the patient's liver").intent == Intent.robot
+    question = services.route("What is the capital of France?")
+    command = services.route("Scan the patient's liver and send the report to hepatology.")
+    assert question.intent == Intent.qa
+    assert command.intent == Intent.robot
+    assert command.scores["robot"] > question.scores["robot"] + 0.3
 
 
 @pytest.mark.model

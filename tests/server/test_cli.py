@@ -30,7 +30,8 @@ def test_route_prints_one_json_object() -> None:
 
 @pytest.mark.model
 def test_route_file_prints_one_object_a_line_in_order(tmp_path: Path) -> None:
-    texts = ["What is the capital of France?", "Scan the patient's liver", "Is ultrasound safe in pregnancy?"]
+    texts = ["What is the capital of France?", "Scan the patient's liver and send the report to hepatology.",
+             "Is ultrasound safe in pregnancy?"]
     f = tmp_path / "in.jsonl"
     f.write_text("".join(json.dumps({"text": t}) + "\n" for t in texts))
     proc = uspilot("route", "--file", str(f))

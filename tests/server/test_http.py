@@ -25,7 +25,7 @@ def test_route_endpoint(client: TestClient) -> None:
 
 
 def test_plan_endpoint_for_a_command(client: TestClient) -> None:
-    body = client.post("/plan", json={"text": "Scan the patient's kidney"}).json()
+    body = client.post("/plan", json={"text": "Scan the patient's liver and send the report to hepatology."}).json()
     assert body["intent"] == "robot"
     assert body["steps"] and all(set(s) == {"api", "args"} for s in body["steps"])
     assert body["edges"] == [[i, i + 1] for i in range(len(body["steps"]) - 1)]

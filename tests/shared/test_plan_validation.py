@@ -135,7 +135,7 @@ def test_cycle(ultrasound_graph: ApiGraph) -> None:
         ApiCall(api="execute_robot"),
     ]
     violations = validate_plan(_plan(steps, edges=[(0, 1), (1, 2), (2, 0)]), ultrasound_graph)
-    assert sorted(v.kind for v in violations) == ["cycle", "edge_not_in_graph"]
+    assert sorted(v.kind for v in violations) == ["cycle", "edge_not_in_graph", "order"]
     cycle = next(v for v in violations if v.kind == "cycle")
     assert "0 -> 1 -> 2 -> 0" in cycle.message
 
@@ -149,8 +149,20 @@ def test_cycle_is_found_even_when_every_edge_is_allowed() -> None:
         }
     )
     plan = _plan([ApiCall(api="a"), ApiCall(api="b")], edges=[(0, 1), (1, 0)], graph_id="loop")
-    assert _kinds(plan, graph) == ["cycle"]
+    assert sorted(_kinds(plan, graph)) == ["cycle", "order"]
     assert _kinds(_plan([ApiCall(api="a"), ApiCall(api="b")], graph_id="loop"), graph) == []
+
+
+def test_list_order_must_respect_the_edges(ultrasound_graph: ApiGraph) -> None:
+    """Steps run in list order: a plan without edges, or with a backwards edge, cannot sneak a forbidden
+    order past the edge check."""
+    steps = [ApiCall(api="execute_robot"), ApiCall(api="change_probe", args={"probe": "linear"})]
+    no_edges = validate_plan(_plan(steps, edges=[]), ultrasound_graph)
+    assert [(v.kind, v.step) for v in no_edges] == [("order", 1)]
+    # change_probe -> detect_organ is a graph edge, but listed backwards it would run detect_organ first.
+    backwards = _plan([ApiCall(api="detect_organ", args={"organ": "liver"}),
+                       ApiCall(api="change_probe", args={"probe": "curvilinear"})], edges=[(1, 0)])
+    assert [(v.kind, v.step) for v in validate_plan(backwards, ultrasound_graph)] == [("order", 0), ("order", 1)]
 
 
 def test_graph_mismatch(ultrasound_graph: ApiGraph) -> None:
