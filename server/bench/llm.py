@@ -39,6 +39,24 @@ def _forward(llm: HFCausalLM, texts: list[str]) -> torch.Tensor:
         return llm.model(**enc, use_cache=False).logits
 
 
+def _measure(llm: HFCausalLM, repeats: int) -> tuple[dict, torch.Tensor]:
+    """Forward latency per batch size and greedy tokens/s for one dtype, plus reference log-probs."""
+    row: dict = {}
+    for batch in _BATCHES:
+        texts = [_PROMPT] * batch
+        row[f"forward_b{batch}_ms"] = round(_median_s(lambda t=texts: _forward(llm, t), repeats) * 1e3, 1)
+    prompt = llm.chat_prompt("What does an ultrasound of the liver show?")
+    enc = llm._encode([prompt], "left")
+
+    def gen() -> None:
+        with torch.inference_mode():
+            llm.model.generate(**enc, max_new_tokens=_GEN_TOKENS, min_new_tokens=_GEN_TOKENS,
+                               do_sample=False, pad_token_id=llm.tokenizer.pad_token_id)
+
+    row["generate_tokens_per_s"] = round(_GEN_TOKENS / _median_s(gen, repeats), 1)
+    return row, torch.log_softmax(_forward(llm, [_PROMPT, prompt]).float(), dim=-1)
+
+
 def run_llm_bench(repeats: int = 3) -> dict:
     cfg = get_settings().llm
     torch.set_num_threads(cfg.torch_threads)
@@ -57,23 +75,7 @@ def run_llm_bench(repeats: int = 3) -> dict:
 
     logits: dict[str, torch.Tensor] = {}
     for dtype in ("float32", "bfloat16"):
-        llm = HFCausalLM(cached, name="bench", dtype=dtype)
-        row: dict = {}
-        for batch in _BATCHES:
-            row[f"forward_b{batch}_ms"] = round(_median_s(lambda b=batch: _forward(llm, [_PROMPT] * b),
-                                                          repeats) * 1e3, 1)
-        prompt = llm.chat_prompt("What does an ultrasound of the liver show?")
-        enc = llm._encode([prompt], "left")
-
-        def gen() -> None:
-            with torch.inference_mode():
-                llm.model.generate(**enc, max_new_tokens=_GEN_TOKENS, min_new_tokens=_GEN_TOKENS,
-                                   do_sample=False, pad_token_id=llm.tokenizer.pad_token_id)
-
-        row["generate_tokens_per_s"] = round(_GEN_TOKENS / _median_s(gen, repeats), 1)
-        logits[dtype] = torch.log_softmax(_forward(llm, [_PROMPT, prompt]).float(), dim=-1)
-        report[dtype] = row
-        del llm
+        report[dtype], logits[dtype] = _measure(HFCausalLM(cached, name="bench", dtype=dtype), repeats)
 
     fp32, bf16 = logits["float32"], logits["bfloat16"]
     report["bf16_vs_fp32"] = {

@@ -9,6 +9,7 @@ invalid one. The trained LLMEG planner replaces this as the default later; this 
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -70,8 +71,8 @@ class PromptedPlanner:
         for name, prop in schema.get("properties", {}).items():
             if "enum" in prop:
                 values = prop["enum"]
-                scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAction:{_spoken(api)}\n{_spoken(name).strip()}:",
-                                        [_spoken(v) for v in values], prefix=self._catalogue)
+                context = f"Request: {request}\nStep: {subtask}\nAction:{_spoken(api)}\n{_spoken(name).strip()}:"
+                scores = self.llm.score(context, [_spoken(v) for v in values], prefix=self._catalogue)
                 args[name] = values[max(range(len(values)), key=scores.__getitem__)]
             elif "default" in prop:
                 args[name] = prop["default"]
@@ -81,8 +82,6 @@ class PromptedPlanner:
         return args
 
     def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
-        import time
-
         t0 = time.perf_counter()
         subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks,
                                   max_new_tokens=self.subtask_tokens, adapter=adapter)

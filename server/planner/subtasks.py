@@ -13,13 +13,13 @@ _EXAMPLES: tuple[tuple[str, str], ...] = (
     ("Stop, please.", "Step 1. Interrupt the robot. Step 2. Done"),
     ("You're pressing too hard.", "Step 1. Decrease the contact force. Step 2. Done"),
     ("Check the carotid artery.",
-     "Step 1. Change the ultrasound probe to linear probe. Step 2. Use camera to detect the carotid artery "
+     ("Step 1. Change the ultrasound probe to linear probe. Step 2. Use camera to detect the carotid artery "
      "area on the side of the neck. Step 3. Execute robotic scanning. Step 4. Segment carotid artery from "
-     "real-time ultrasound image. Step 5. Publish report to vascular surgery department. Step 6. Done"),
+     "real-time ultrasound image. Step 5. Publish report to vascular surgery department. Step 6. Done")),
     ("Scan the patient's spleen and send the report to gastroenterology.",
-     "Step 1. Change the ultrasound probe to curvilinear probe. Step 2. Use camera to detect the spleen area "
+     ("Step 1. Change the ultrasound probe to curvilinear probe. Step 2. Use camera to detect the spleen area "
      "on upper left part of abdomen. Step 3. Execute robotic scanning. Step 4. Segment spleen from real-time "
-     "ultrasound image. Step 5. Publish report to gastroenterology department. Step 6. Done"),
+     "ultrasound image. Step 5. Publish report to gastroenterology department. Step 6. Done")),
 )
 #: The prompt ends inside the first step so the model cannot wander off the format.
 _OPENING = "Step 1."

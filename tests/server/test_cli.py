@@ -15,7 +15,7 @@ ENV = {**os.environ, "USPILOT_LLM__TORCH_THREADS": "1", "HF_HUB_OFFLINE": "1"}
 
 def uspilot(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True, text=True,
-                          env=ENV, timeout=timeout)
+                          env=ENV, timeout=timeout, check=False)
 
 
 @pytest.mark.model

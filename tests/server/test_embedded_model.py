@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import torch
 import pytest
+import torch
 
 from server.llm import AdapterNotFoundError, LLMBackend, ModelNotAvailableError
 from server.llm.embedded import converted_dir, ensure_converted, locate_gguf
