@@ -46,7 +46,13 @@ services:
       redis:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request, sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4).status == 200 else 1)"]
+      test:
+        - CMD
+        - python
+        - -c
+        - >-
+          import urllib.request, sys;
+          sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4).status == 200 else 1)
       interval: 15s
       timeout: 5s
       retries: 5
@@ -75,7 +81,8 @@ services:
   vllm:
     profiles: ["gpu"]
     # Pin a release tag or digest for production; :latest is a placeholder.
-    image: vllm/vllm-openai:latest
+    # Pinned: OpenAICompatibleLLM.score relies on echo + logprobs with max_tokens=0; re-test on upgrade.
+    image: vllm/vllm-openai:v0.11.0
     command: ["--model", "meta-llama/Meta-Llama-3-8B-Instruct", "--dtype", "bfloat16", "--max-model-len", "8192"]
     environment:
       # The Llama 3 weights are gated: the token must have been granted access.

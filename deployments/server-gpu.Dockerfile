@@ -18,9 +18,9 @@
 # nvidia/cuda images have enabled, so no deadsnakes PPA is needed. Copying /usr/local from the
 # python:3.11 image instead is not an option: that image is Debian bookworm (glibc 2.36) and its
 # interpreter would not run on Ubuntu 22.04 (glibc 2.35).
-FROM nvidia/cuda:12.4.1-runtime-ubuntu22.04
+FROM nvidia/cuda:12.8.1-runtime-ubuntu22.04
 
-ARG TORCH_INDEX=https://download.pytorch.org/whl/cu124
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cu128
 ARG DEBIAN_FRONTEND=noninteractive
 
 # hadolint ignore=DL3008

@@ -9,10 +9,14 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from server.services import Services
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_NO_ADVISORY_WARNINGS", "1")
@@ -69,7 +73,7 @@ def _read_texts(text: str | None, file: Path | None) -> list[str]:
     return texts
 
 
-def _services():  # type: ignore[no-untyped-def]
+def _services() -> Services:
     from server.llm.base import ModelNotAvailableError
     from server.services import build_services
     from server.settings import get_settings
@@ -85,31 +89,30 @@ def _emit(obj: dict) -> None:
     sys.stdout.flush()
 
 
-@app.command()
-def route(text: TextArg = None, file: FileOpt = None) -> None:
-    """Classify requests as a question (qa) or a robot command (robot)."""
+def _run_each(text: str | None, file: Path | None, handle: Callable[[Services, str], dict]) -> None:
+    """Check every input first, load the model once, then print one JSON object per request, in order."""
     texts = _read_texts(text, file)
     services = _services()
     for t in texts:
-        _emit(services.router.route(t).model_dump(mode="json"))
+        _emit(handle(services, t))
+
+
+@app.command()
+def route(text: TextArg = None, file: FileOpt = None) -> None:
+    """Classify requests as a question (qa) or a robot command (robot)."""
+    _run_each(text, file, lambda s, t: s.router.route(t).model_dump(mode="json"))
 
 
 @app.command()
 def plan(text: TextArg = None, file: FileOpt = None) -> None:
     """Route requests and plan a validated API chain for commands."""
-    texts = _read_texts(text, file)
-    services = _services()
-    for t in texts:
-        _emit(services.plan(t).to_json())
+    _run_each(text, file, lambda s, t: s.plan(t).to_json())
 
 
 @app.command()
 def answer(text: TextArg = None, file: FileOpt = None) -> None:
     """Answer questions with the QA model."""
-    texts = _read_texts(text, file)
-    services = _services()
-    for t in texts:
-        _emit(services.qa.answer(t).model_dump(mode="json"))
+    _run_each(text, file, lambda s, t: s.qa.answer(t).model_dump(mode="json"))
 
 
 @app.command()

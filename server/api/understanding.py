@@ -6,9 +6,11 @@ Model calls run in a worker thread so the event loop keeps serving health checks
 from __future__ import annotations
 
 import time
-from typing import Annotated
+from collections.abc import Callable
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends
+from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import get_services, valid_text
@@ -19,12 +21,16 @@ router = APIRouter(tags=["understanding"])
 ServicesDep = Annotated[Services, Depends(get_services)]
 
 
+async def _timed(stage: str, fn: Callable[[str], BaseModel], text: str) -> dict[str, Any]:
+    """``fn(text)`` in a worker thread, as a JSON dict with its wall time under ``timings_ms[stage]``."""
+    t0 = time.perf_counter()
+    result = await run_in_threadpool(fn, text)
+    return {**result.model_dump(mode="json"), "timings_ms": {stage: (time.perf_counter() - t0) * 1e3}}
+
+
 @router.post("/route", response_model=RouteResponse, summary="Classify a request as a question or a command")
 async def route(body: TextRequest, services: ServicesDep) -> RouteResponse:
-    text = valid_text(body.text)
-    t0 = time.perf_counter()
-    result = await run_in_threadpool(services.router.route, text)
-    return RouteResponse(**result.model_dump(mode="json"), timings_ms={"route": (time.perf_counter() - t0) * 1e3})
+    return RouteResponse(**await _timed("route", services.router.route, valid_text(body.text)))
 
 
 @router.post("/plan", response_model=PlanResponse,
@@ -37,7 +43,4 @@ async def plan(body: TextRequest, services: ServicesDep) -> PlanResponse:
 
 @router.post("/answer", response_model=AnswerResponse, summary="Answer a question")
 async def answer(body: TextRequest, services: ServicesDep) -> AnswerResponse:
-    text = valid_text(body.text)
-    t0 = time.perf_counter()
-    result = await run_in_threadpool(services.qa.answer, text)
-    return AnswerResponse(**result.model_dump(mode="json"), timings_ms={"answer": (time.perf_counter() - t0) * 1e3})
+    return AnswerResponse(**await _timed("answer", services.qa.answer, valid_text(body.text)))
