@@ -80,7 +80,6 @@ services:
   # deployments/compose.gpu.yml points the server at it.
   vllm:
     profiles: ["gpu"]
-    # Pin a release tag or digest for production; :latest is a placeholder.
     # Pinned: OpenAICompatibleLLM.score relies on echo + logprobs with max_tokens=0; re-test on upgrade.
     image: vllm/vllm-openai:v0.11.0
     command: ["--model", "meta-llama/Meta-Llama-3-8B-Instruct", "--dtype", "bfloat16", "--max-model-len", "8192"]
