@@ -114,3 +114,25 @@ def test_unknown_adapter_is_an_error_not_a_silent_fallback(llm: LLMBackend) -> N
     assert llm.resolve_adapter("base") is None
     with pytest.raises(AdapterNotFoundError, match="robot_adapter"):
         llm.generate(["hello"], max_new_tokens=2, adapter="robot_adapter")
+
+
+@pytest.fixture(scope="module")
+def llm_fp32(llm: LLMBackend) -> HFCausalLM:
+    """The same weights in float32, where packing must not change scores beyond rounding."""
+    return HFCausalLM(llm.model_dir, name="fp32", dtype="float32")
+
+
+@pytest.mark.parametrize(("backend", "tolerance"), [("llm_fp32", 1e-3), ("llm", 0.3)])
+def test_packed_scoring_equals_scoring_each_candidate_alone(request, backend: str, tolerance: float) -> None:
+    """One packed forward with a block mask must give what separate runs give, candidate by candidate
+    (bf16 only reorders sums, hence its looser tolerance)."""
+    model = request.getfixturevalue(backend)
+    prefix = "These are the robot's actions:\n- change probe: ProbeChange.\n- execute robot: RobotExecution.\n"
+    context = "Step: Change the ultrasound probe to linear probe.\nAction:"
+    cands = [" change probe", " execute robot", " interrupt", " publish report to the hepatology department"]
+    packed = model.score(context, cands, prefix=prefix)
+    alone = [model.score(context, [c], prefix=prefix)[0] for c in cands]
+    assert packed == pytest.approx(alone, abs=tolerance, rel=tolerance / 10)
+    assert max(packed) == packed[0]
+    assert model.score("", cands, prefix=prefix + context) == pytest.approx(packed, abs=tolerance, rel=tolerance / 10)
+    assert model.score(prefix + context, cands) == pytest.approx(packed, abs=tolerance, rel=tolerance / 10)
