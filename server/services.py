@@ -107,6 +107,7 @@ def build_services(settings: Settings) -> Services:
     return Services(
         settings=settings, llm=llm, graph=graph, router=PromptedRouter(llm),
         planner=PromptedPlanner(llm, graph, max_subtasks=settings.planner.max_subtasks,
-                                subtask_tokens=settings.planner.subtask_tokens),
+                                subtask_tokens=settings.planner.subtask_tokens,
+                                selection=settings.planner.selection),
         qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens),
     )

@@ -55,6 +55,9 @@ class PlannerSettings(BaseModel):
     """The prompted LLM+LLM baseline planner (the trained LLMEG planner arrives later)."""
 
     graph: str = "ultrasound"
+    #: How the baseline maps a subtask to an API: "channel" scores the subtask given each API's
+    #: description (14/16 right on the embedded model), "direct" scores API names (the paper's form).
+    selection: Literal["channel", "direct"] = "channel"
     max_subtasks: int = Field(default=10, ge=1, le=20)
     subtask_tokens: int = Field(default=120, ge=16, le=512)
 

@@ -102,6 +102,22 @@ class LLMBackend(ABC):
         its key/value states so that repeated choices against the same catalogue stay cheap.
         """
 
+    @abstractmethod
+    def score_pairs(self, pairs: Sequence[tuple[str, str]]) -> list[float]:
+        """Total log-probability of each ``continuation`` after its own ``context``, in one batch.
+
+        The general form behind noisy-channel choices, where the candidates differ in the context
+        (an API's description) and the continuation is the same request text.
+        """
+
+    def score_continuation(self, contexts: Sequence[str], continuation: str) -> list[float]:
+        """log P(continuation | context_i) for each context: a noisy-channel choice among contexts.
+
+        Backends may cache the contexts' states, since the same set (a graph's API descriptions) is
+        scored against every subtask.
+        """
+        return self.score_pairs([(ctx, continuation) for ctx in contexts])
+
     def resolve_adapter(self, adapter: str | None) -> str | None:
         """``None`` for the base model, else the adapter's name; unknown names are an error, not a
         silent fallback, because a wrong adapter changes what the robot is told to do."""

@@ -11,6 +11,7 @@ import copy
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -42,6 +43,7 @@ class HFCausalLM(LLMBackend):
         self.model.to(self.device).eval()
         self._lock = threading.Lock()
         self._prefix_cache: OrderedDict[str, tuple[torch.Tensor, object]] = OrderedDict()
+        self._contexts_cache: OrderedDict[tuple[str, ...], _ContextBatch] = OrderedDict()
 
     # -- shape -------------------------------------------------------------------------------------
     @property
@@ -152,6 +154,90 @@ class HFCausalLM(LLMBackend):
                     total = total + logp[rows, torch.tensor(ids[1:])].sum()
                 scores.append(float(total))
         return scores
+
+    def score_pairs(self, pairs: Sequence[tuple[str, str]]) -> list[float]:
+        if not pairs:
+            return []
+        encoded = [(self._ids(ctx), self._ids(cont)) for ctx, cont in pairs]
+        if any(not ctx or not cont for ctx, cont in encoded):
+            raise ValueError("every pair needs a non-empty context and continuation")
+        ids, mask = _right_padded([ctx + cont for ctx, cont in encoded], self.tokenizer.pad_token_id)
+        with self._lock, torch.inference_mode():
+            logits = self.model(input_ids=ids.to(self.device), attention_mask=mask.to(self.device),
+                                use_cache=False).logits
+        logp = torch.log_softmax(logits.float(), dim=-1)
+        scores = []
+        for row, (ctx, cont) in enumerate(encoded):
+            positions = torch.arange(len(ctx) - 1, len(ctx) + len(cont) - 1)
+            scores.append(float(logp[row, positions, torch.tensor(cont)].sum()))
+        return scores
+
+
+    def _contexts_state(self, contexts: tuple[str, ...]) -> _ContextBatch:
+        """KV states of a left-padded batch of contexts, computed once per distinct set of contexts."""
+        hit = self._contexts_cache.get(contexts)
+        if hit is not None:
+            self._contexts_cache.move_to_end(contexts)
+            return hit
+        rows = [self._ids(c) for c in contexts]
+        if any(not r for r in rows):
+            raise ValueError("every context must be non-empty")
+        width = max(len(r) for r in rows)
+        pad = self.tokenizer.pad_token_id
+        ids = torch.tensor([[pad] * (width - len(r)) + r for r in rows])
+        mask = torch.tensor([[0] * (width - len(r)) + [1] * len(r) for r in rows])
+        positions = (mask.cumsum(dim=1) - 1).clamp(min=0)
+        out = self.model(input_ids=ids.to(self.device), attention_mask=mask.to(self.device),
+                         position_ids=positions.to(self.device), use_cache=True)
+        state = _ContextBatch(cache=out.cache, mask=mask, lengths=mask.sum(dim=1),
+                              last_logp=torch.log_softmax(out.logits[:, -1, :].float(), dim=-1))
+        self._contexts_cache[contexts] = state
+        while len(self._contexts_cache) > _PREFIX_CACHE_SIZE:
+            self._contexts_cache.popitem(last=False)
+        return state
+
+    def score_continuation(self, contexts: Sequence[str], continuation: str) -> list[float]:
+        if not contexts:
+            return []
+        cont = self._ids(continuation)
+        if not cont:
+            raise ValueError("the continuation must be non-empty")
+        with self._lock, torch.inference_mode():
+            state = self._contexts_state(tuple(contexts))
+            batch = len(contexts)
+            total = state.last_logp[:, cont[0]].clone()
+            if len(cont) > 1:
+                past = copy.deepcopy(state.cache)
+                tokens = torch.tensor([cont[:-1]]).expand(batch, -1)
+                mask = torch.cat([state.mask, torch.ones(batch, len(cont) - 1, dtype=torch.long)], dim=1)
+                positions = state.lengths[:, None] + torch.arange(len(cont) - 1)[None, :]
+                out = self.model(input_ids=tokens.to(self.device), attention_mask=mask.to(self.device),
+                                 position_ids=positions.to(self.device), cache=past, use_cache=True)
+                logp = torch.log_softmax(out.logits.float(), dim=-1)
+                total = total + logp.gather(-1, torch.tensor([cont[1:]]).expand(batch, -1)[..., None]
+                                            ).squeeze(-1).sum(dim=1)
+        return [float(x) for x in total]
+
+
+@dataclass(frozen=True)
+class _ContextBatch:
+    """Cached states of a left-padded batch of contexts (see ``score_continuation``)."""
+
+    cache: object
+    mask: torch.Tensor
+    lengths: torch.Tensor
+    last_logp: torch.Tensor
+
+
+def _right_padded(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ids, mask) of a right-padded batch."""
+    width = max(len(r) for r in rows)
+    ids = torch.full((len(rows), width), pad, dtype=torch.long)
+    mask = torch.zeros((len(rows), width), dtype=torch.long)
+    for i, r in enumerate(rows):
+        ids[i, : len(r)] = torch.tensor(r)
+        mask[i, : len(r)] = 1
+    return ids, mask
 
 
 def _packed_candidates(ctx_ids: list[int], cand_ids: list[list[int]], seen: int

@@ -61,13 +61,20 @@ class OpenAICompatibleLLM(LLMBackend):
         return [cut_at_stop(c["text"], stop).strip() for c in choices]
 
     def score(self, context: str, candidates: Sequence[str], prefix: str = "") -> list[float]:
-        head = prefix + context
-        body = self._complete({"prompt": [head + c for c in candidates], "max_tokens": 0, "echo": True,
+        return self.score_pairs([(prefix + context, c) for c in candidates])
+
+    def score_pairs(self, pairs: Sequence[tuple[str, str]]) -> list[float]:
+        """Prompt log-probabilities of the continuation's tokens (those starting at or after the end of
+        the context, by ``text_offset``), with ``echo`` and no generated token."""
+        if not pairs:
+            return []
+        body = self._complete({"prompt": [ctx + cont for ctx, cont in pairs], "max_tokens": 0, "echo": True,
                                "logprobs": 1, "temperature": 0.0})
         scores = []
         for choice in sorted(body["choices"], key=lambda c: c["index"]):
+            head = len(pairs[choice["index"]][0])
             lp = choice["logprobs"]
             total = sum(tok_lp for off, tok_lp in zip(lp["text_offset"], lp["token_logprobs"], strict=True)
-                        if off >= len(head) and tok_lp is not None)
+                        if off >= head and tok_lp is not None)
             scores.append(float(total))
         return scores

@@ -1,7 +1,8 @@
 """The paper's "LLM+LLM" baseline planner.
 
 The LLM writes subtasks; then, for each subtask, it picks one API by log-likelihood among the graph's
-API names (so it can never name an API the graph lacks) and fills enumerated arguments the same way.
+APIs (so it can never name an API the graph lacks) and fills enumerated arguments the same way; see
+``selection.py`` for the two ways of scoring.
 Steps are ordered as the subtasks are. Nothing forces consecutive APIs to be joined by a graph edge,
 so the resulting plan is validated and its violations are reported: the robot never receives an
 invalid one. The trained LLMEG planner replaces this as the default later; this stays as a baseline.
@@ -14,24 +15,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from server.llm.base import LLMBackend
+from server.planner.selection import Selection, make_chooser
 from server.planner.subtasks import decompose
 from shared.api_graph import ApiCall, ApiGraph
 from shared.plan import Plan, chain_edges
 
 METHOD = "llm+llm-prompted"
-
-
-def _spoken(value: Any) -> str:
-    """An identifier as words ("change_probe" → " change probe"): small models score words far better
-    than snake_case (5 of 12 hand-written steps mapped right versus 2 on the embedded model)."""
-    return " " + str(value).replace("_", " ")
-
-
-def api_catalogue(graph: ApiGraph) -> str:
-    """The scoring prefix: every API with its description, once per graph (its KV states are cached)."""
-    lines = [f"-{_spoken(spec.name)}: {spec.description}" for spec in graph.apis]
-    return ("These are the robot's actions:\n" + "\n".join(lines) +
-            "\n\nFor each step, name the one action that performs it.\n")
 
 
 @dataclass
@@ -44,20 +33,15 @@ class PlannerOutput:
 class PromptedPlanner:
     """LLM decomposition + per-subtask API choice by log-likelihood over the graph's API names."""
 
-    method = METHOD
-
-    def __init__(self, llm: LLMBackend, graph: ApiGraph, *, max_subtasks: int, subtask_tokens: int) -> None:
+    def __init__(self, llm: LLMBackend, graph: ApiGraph, *, max_subtasks: int, subtask_tokens: int,
+                 selection: Selection = "channel") -> None:
         self.llm = llm
         self.graph = graph
         self.max_subtasks = max_subtasks
         self.subtask_tokens = subtask_tokens
-        self._catalogue = api_catalogue(graph)
-        self._names = graph.names()
-
-    def choose_api(self, request: str, subtask: str) -> str:
-        scores = self.llm.score(f"Request: {request}\nStep: {subtask}\nAction:",
-                                [_spoken(n) for n in self._names], prefix=self._catalogue)
-        return self._names[max(range(len(scores)), key=scores.__getitem__)]
+        self.chooser = make_chooser(selection, llm, graph)
+        #: The label every plan carries, so results of the two selection variants never mix.
+        self.method = f"{METHOD}:{selection}"
 
     def fill_args(self, request: str, subtask: str, api: str) -> dict[str, Any]:
         """Arguments for ``api``: enumerated values chosen by likelihood, defaults for the rest.
@@ -70,10 +54,7 @@ class PromptedPlanner:
         args: dict[str, Any] = {}
         for name, prop in schema.get("properties", {}).items():
             if "enum" in prop:
-                values = prop["enum"]
-                context = f"Request: {request}\nStep: {subtask}\nAction:{_spoken(api)}\n{_spoken(name).strip()}:"
-                scores = self.llm.score(context, [_spoken(v) for v in values], prefix=self._catalogue)
-                args[name] = values[max(range(len(values)), key=scores.__getitem__)]
+                args[name] = self.chooser.choose_value(request, subtask, api, name, prop["enum"])
             elif "default" in prop:
                 args[name] = prop["default"]
             elif name in required and "minimum" in prop and "maximum" in prop:
@@ -88,13 +69,13 @@ class PromptedPlanner:
         t1 = time.perf_counter()
         steps: list[ApiCall] = []
         for subtask in subtasks:
-            api = self.choose_api(request, subtask)
+            api = self.chooser.choose_api(request, subtask)
             call = ApiCall(api=api, args=self.fill_args(request, subtask, api))
             if steps and steps[-1] == call:
                 continue  # two subtasks that map to the same call are one step
             steps.append(call)
         t2 = time.perf_counter()
         plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=subtasks, steps=steps,
-                    edges=chain_edges(len(steps)), planner=METHOD)
+                    edges=chain_edges(len(steps)), planner=self.method)
         return PlannerOutput(plan=plan, raw_subtasks=raw,
                              timings_ms={"decompose": (t1 - t0) * 1e3, "select": (t2 - t1) * 1e3})

@@ -67,7 +67,7 @@ def test_planner_only_emits_apis_and_arguments_of_the_graph(services: Services) 
     # (which this baseline does not constrain) can be wrong.
     assert kinds <= {"edge_not_in_graph"}
     assert plan.edges == [(i, i + 1) for i in range(len(plan.steps) - 1)]
-    assert plan.planner == "llm+llm-prompted"
+    assert plan.planner == "llm+llm-prompted:channel"
 
 
 @pytest.mark.model
@@ -82,3 +82,27 @@ def test_qa_baseline_answers(services: Services) -> None:
     answer = services.answer("What organ does a gallbladder ultrasound look at?")
     assert len(answer.text.split()) >= 5
     assert answer.adapter == "base" and answer.method == "base-model"
+
+
+@pytest.mark.model
+@pytest.mark.parametrize("selection", ["channel", "direct"])
+def test_both_choosers_map_paper_style_subtasks(services: Services, selection: str) -> None:
+    """Both choosers return graph names and enum values; the channel one must also get the paper's
+    own wording right (the direct one is the weak baseline it is compared against)."""
+    from server.planner.selection import make_chooser
+
+    chooser = make_chooser(selection, services.llm, services.graph)
+    request = "Scan the patient's spleen and send the report to gastroenterology."
+    cases = [("Change the ultrasound probe to curvilinear probe.", "change_probe", "probe", "curvilinear"),
+             ("Use camera to detect the spleen area on upper left part of abdomen.", "detect_organ", "organ",
+              "spleen"),
+             ("Publish report to gastroenterology department.", "publish_report", "department",
+              "gastroenterology")]
+    for subtask, api, param, value in cases:
+        chosen = chooser.choose_api(request, subtask)
+        assert services.graph.has_api(chosen)
+        values = services.graph.spec(api).params["properties"][param]["enum"]
+        picked = chooser.choose_value(request, subtask, api, param, values)
+        assert picked in values
+        if selection == "channel":
+            assert (chosen, picked) == (api, value)

@@ -136,3 +136,20 @@ def test_packed_scoring_equals_scoring_each_candidate_alone(request, backend: st
     assert max(packed) == packed[0]
     assert model.score("", cands, prefix=prefix + context) == pytest.approx(packed, abs=tolerance, rel=tolerance / 10)
     assert model.score(prefix + context, cands) == pytest.approx(packed, abs=tolerance, rel=tolerance / 10)
+
+
+def test_channel_scoring_equals_pairwise_scoring(llm_fp32: HFCausalLM, llm: LLMBackend) -> None:
+    """Cached, left-padded context batches must score like each (context, continuation) run alone."""
+    contexts = ["Robot action: ProbeChange. Changes the probe.\nInstruction:",
+                "Robot action: Interrupt. Stops the current motion at once.\nInstruction:",
+                "Robot action: OrganSegmentation. Segments the named organ from the real-time image.\nInstruction:"]
+    continuation = " Stop the robot now."
+    for model, tol in ((llm_fp32, 1e-3), (llm, 0.6)):
+        pairs = model.score_pairs([(c, continuation) for c in contexts])
+        channel = model.score_continuation(contexts, continuation)
+        assert channel == pytest.approx(pairs, abs=tol)
+        assert model.score_continuation(contexts, continuation) == channel  # cached states reused
+    best = llm_fp32.score_continuation(contexts, continuation)
+    assert max(range(3), key=best.__getitem__) == 1
+    with pytest.raises(ValueError):
+        llm.score_continuation(contexts, "")
