@@ -108,6 +108,7 @@ def build_services(settings: Settings) -> Services:
         settings=settings, llm=llm, graph=graph, router=PromptedRouter(llm),
         planner=PromptedPlanner(llm, graph, max_subtasks=settings.planner.max_subtasks,
                                 subtask_tokens=settings.planner.subtask_tokens,
-                                selection=settings.planner.selection),
+                                selection=settings.planner.selection,
+                                detect_live_commands=settings.planner.detect_live_commands),
         qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens),
     )

@@ -58,6 +58,8 @@ class PlannerSettings(BaseModel):
     #: How the baseline maps a subtask to an API: "channel" scores the subtask given each API's
     #: description (14/16 right on the embedded model), "direct" scores API names (the paper's form).
     selection: Literal["channel", "direct"] = "channel"
+    #: Plan "stop" / "that hurts" as their single live-control API instead of decomposing them.
+    detect_live_commands: bool = True
     max_subtasks: int = Field(default=10, ge=1, le=20)
     subtask_tokens: int = Field(default=120, ge=16, le=512)
 

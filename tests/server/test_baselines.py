@@ -106,3 +106,20 @@ def test_both_choosers_map_paper_style_subtasks(services: Services, selection: s
         assert picked in values
         if selection == "channel":
             assert (chosen, picked) == (api, value)
+
+
+def test_live_control_apis_come_from_the_graph(services: Services) -> None:
+    from server.planner.live_commands import live_control_apis
+
+    assert set(live_control_apis(services.graph)) == {
+        "interrupt", "continue", "increase_force", "decrease_force", "emergency_stop"}
+
+
+@pytest.mark.model
+def test_stop_is_planned_as_a_single_live_control_step(services: Services) -> None:
+    result = services.planner.plan("stop")
+    assert [s.api for s in result.plan.steps] in (["interrupt"], ["emergency_stop"])
+    assert result.plan.edges == [] and "decompose" not in result.timings_ms
+    assert validate_plan(result.plan, services.graph) == []
+    scan = services.planner.plan("Scan the patient's liver and send the report to hepatology.")
+    assert len(scan.plan.steps) > 1 and "decompose" in scan.timings_ms

@@ -30,7 +30,7 @@ def test_plan_endpoint_for_a_command(client: TestClient) -> None:
     assert body["steps"] and all(set(s) == {"api", "args"} for s in body["steps"])
     assert body["edges"] == [[i, i + 1] for i in range(len(body["steps"]) - 1)]
     assert body["valid"] == (body["violations"] == [])
-    assert {"route", "decompose", "select", "validate"} <= set(body["timings_ms"])
+    assert {"route", "live_check", "decompose", "select", "validate"} <= set(body["timings_ms"])
 
 
 def test_plan_endpoint_for_a_question_has_no_steps(client: TestClient) -> None:
