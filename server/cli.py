@@ -166,5 +166,23 @@ def bench_llm(
     _emit(report)
 
 
+@bench_app.command("baselines")
+def bench_baselines(
+    data: Annotated[Path | None, typer.Option(help="Folder with routing/subtask_api/live_commands.jsonl.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write the figures as JSON here.")] = None,
+) -> None:
+    """Accuracy and latency of the prompted router, API selection and live-command detection."""
+    from server.bench.baselines import DEFAULT_PROBES, run_baselines_bench
+
+    folder = data or DEFAULT_PROBES
+    missing = [n for n in ("routing.jsonl", "subtask_api.jsonl", "live_commands.jsonl") if not (folder / n).is_file()]
+    if missing:
+        _fail(f"{folder} lacks {', '.join(missing)}")
+    report = run_baselines_bench(folder)
+    if out:
+        out.write_text(json.dumps(report, indent=2))
+    _emit(report)
+
+
 if __name__ == "__main__":
     app()

@@ -40,8 +40,9 @@ class PromptedRouter:
 
     method = METHOD
 
-    def __init__(self, llm: LLMBackend) -> None:
+    def __init__(self, llm: LLMBackend, calibrated: bool = True) -> None:
         self.llm = llm
+        self.calibrated = calibrated
 
     def _label_logprobs(self, text: str) -> list[float]:
         context = f"Request: {text.strip()}\nThis request is"
@@ -49,7 +50,7 @@ class PromptedRouter:
 
     @cached_property
     def _bias(self) -> list[float]:
-        return self._label_logprobs(_CONTENT_FREE)
+        return self._label_logprobs(_CONTENT_FREE) if self.calibrated else [0.0] * len(_LABELS)
 
     def route(self, text: str) -> RouteResult:
         raw = self._label_logprobs(text)

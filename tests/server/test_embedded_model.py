@@ -153,3 +153,14 @@ def test_channel_scoring_equals_pairwise_scoring(llm_fp32: HFCausalLM, llm: LLMB
     assert max(range(3), key=best.__getitem__) == 1
     with pytest.raises(ValueError):
         llm.score_continuation(contexts, "")
+
+
+def test_hf_backend_loads_a_local_checkpoint_folder(llm: LLMBackend) -> None:
+    """The production path for a local Llama-family checkpoint is the same class, chosen by settings."""
+    from server.llm import load_backend
+
+    hf = load_backend(LLMSettings(backend="hf", model_path=llm.model_dir, dtype="float32"))
+    assert hf.name == f"hf:{llm.model_dir.name}" and hf.num_layers == 30
+    assert hf.score("The capital of France is", [" Paris", " purple"])[0] > -3
+    with pytest.raises(ModelNotAvailableError, match="MODEL_PATH"):
+        load_backend(LLMSettings(backend="hf", model_path=llm.model_dir / "missing"))
