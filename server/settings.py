@@ -39,6 +39,10 @@ class LLMSettings(BaseModel):
     #: bf16 measured ~2.3x faster than fp32 for batched forwards on this AMX-BF16 CPU (uspilot bench llm).
     dtype: Literal["float32", "bfloat16", "float16"] = "bfloat16"
     device: str = "cpu"
+    #: "eager" attention: on this CPU, bf16 SDPA garbles left-padded rows in batched generation
+    #: ("What is the capital of France?" → "L'Étoile, la Marseillaise, …" when batched) while eager
+    #: answers "Paris" and runs as fast (277 vs 288 ms for a batch of 8). GPUs may prefer "sdpa".
+    attn_implementation: Literal["eager", "sdpa"] = "eager"
     #: On a busy 2-core machine one thread beats two (two collapse to ~1 token/s).
     torch_threads: int = Field(default=1, ge=1)
     #: For ``openai``: an OpenAI-compatible server such as vLLM.

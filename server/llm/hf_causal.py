@@ -29,7 +29,7 @@ class HFCausalLM(LLMBackend):
     """Backend over ``transformers.AutoModelForCausalLM`` loaded from a local folder."""
 
     def __init__(self, model_dir: Path, *, name: str, dtype: str = "bfloat16", device: str = "cpu",
-                 max_new_tokens: int = 160, max_input_tokens: int = 2048) -> None:
+                 max_new_tokens: int = 160, max_input_tokens: int = 2048, attn_implementation: str = "eager") -> None:
         self.name = name
         self.model_dir = Path(model_dir)
         self.dtype = _DTYPES[dtype]
@@ -39,7 +39,8 @@ class HFCausalLM(LLMBackend):
         self.tokenizer = AutoTokenizer.from_pretrained(self.model_dir)
         if self.tokenizer.pad_token_id is None:
             self.tokenizer.pad_token = self.tokenizer.eos_token
-        self.model = AutoModelForCausalLM.from_pretrained(self.model_dir, dtype=self.dtype)
+        self.model = AutoModelForCausalLM.from_pretrained(self.model_dir, dtype=self.dtype,
+                                                          attn_implementation=attn_implementation)
         self.model.to(self.device).eval()
         self._lock = threading.Lock()
         self._prefix_cache: OrderedDict[str, tuple[torch.Tensor, object]] = OrderedDict()

@@ -1,10 +1,13 @@
-"""The QA baseline: the base model answers with a short ultrasound-assistant system prompt.
+"""The QA baseline: the base model answers, with its own default chat template.
 
-The trained QA adapter replaces this as the default later; this stays as the named baseline.
+A custom "you are an ultrasound assistant" system prompt made the 135M model worse (it answered "What
+is the capital of France?" with "L'Alma, la France, …" instead of "Paris"), so the baseline is the base
+model as shipped. The trained QA adapter replaces this as the default later; this stays as the baseline.
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 
 from server.llm.base import LLMBackend
@@ -12,9 +15,13 @@ from shared.routing import Answer
 
 METHOD = "base-model"
 
-_SYSTEM = ("You are USPilot, the assistant of a robotic ultrasound scanner. Answer clinicians' and "
-           "patients' questions briefly and accurately in two or three sentences. If a question needs a "
-           "doctor's judgement, say so.")
+_SENTENCE_END = re.compile(r"[.!?](?=\s|$)")
+
+
+def trim_to_sentence(text: str) -> str:
+    """``text`` up to its last complete sentence, so a token budget never ends an answer mid-word."""
+    ends = [m.end() for m in _SENTENCE_END.finditer(text)]
+    return text[: ends[-1]] if ends else text
 
 
 class BaseModelQA:
@@ -27,10 +34,10 @@ class BaseModelQA:
         self.max_new_tokens = max_new_tokens
 
     def answer_many(self, questions: Sequence[str], adapter: str | None = None) -> list[Answer]:
-        prompts = [self.llm.chat_prompt(q.strip(), system=_SYSTEM) for q in questions]
+        prompts = [self.llm.chat_prompt(q.strip()) for q in questions]
         texts = self.llm.generate(prompts, max_new_tokens=self.max_new_tokens, adapter=adapter)
         used = self.llm.resolve_adapter(adapter) or "base"
-        return [Answer(text=t, adapter=used, method=METHOD) for t in texts]
+        return [Answer(text=trim_to_sentence(t), adapter=used, method=METHOD) for t in texts]
 
     def answer(self, question: str, adapter: str | None = None) -> Answer:
         return self.answer_many([question], adapter)[0]

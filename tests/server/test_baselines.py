@@ -80,7 +80,7 @@ def test_a_question_gets_an_empty_plan(services: Services) -> None:
 @pytest.mark.model
 def test_qa_baseline_answers(services: Services) -> None:
     answer = services.answer("What organ does a gallbladder ultrasound look at?")
-    assert len(answer.text.split()) >= 5
+    assert len(answer.text.split()) >= 5 and answer.text[-1] in ".!?"
     assert answer.adapter == "base" and answer.method == "base-model"
 
 
@@ -123,3 +123,12 @@ def test_stop_is_planned_as_a_single_live_control_step(services: Services) -> No
     assert validate_plan(result.plan, services.graph) == []
     scan = services.planner.plan("Scan the patient's liver and send the report to hepatology.")
     assert len(scan.plan.steps) > 1 and "decompose" in scan.timings_ms
+
+
+def test_answers_are_trimmed_to_whole_sentences() -> None:
+    from server.qa.base_answer import trim_to_sentence
+
+    assert trim_to_sentence("The liver filters blood. It also stores gly") == "The liver filters blood."
+    assert trim_to_sentence("No sentence end here") == "No sentence end here"
+    assert trim_to_sentence("Is it safe? Yes! Mostly") == "Is it safe? Yes!"
+    assert trim_to_sentence("Normal size is 11.5 cm") == "Normal size is 11.5 cm"

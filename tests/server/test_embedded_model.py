@@ -42,7 +42,7 @@ def test_conversion_cache_reproduces_the_gguf_model_exactly(tmp_path) -> None:
 
     tok = AutoTokenizer.from_pretrained(gguf.parent, gguf_file=gguf.name)
     direct = AutoModelForCausalLM.from_pretrained(gguf.parent, gguf_file=gguf.name).eval()
-    cached = HFCausalLM(folder, name="cached", dtype="float32")
+    cached = HFCausalLM(folder, name="cached", dtype="float32", attn_implementation="sdpa")  # as `direct`
     ids = tok("The liver sits under the right ribs", return_tensors="pt")
     with torch.inference_mode():
         expected = direct(**ids).logits
@@ -164,3 +164,12 @@ def test_hf_backend_loads_a_local_checkpoint_folder(llm: LLMBackend) -> None:
     assert hf.score("The capital of France is", [" Paris", " purple"])[0] > -3
     with pytest.raises(ModelNotAvailableError, match="MODEL_PATH"):
         load_backend(LLMSettings(backend="hf", model_path=llm.model_dir / "missing"))
+
+
+def test_batched_generation_matches_single_prompts(llm: LLMBackend) -> None:
+    """Left padding must not change a greedy answer (bf16 SDPA did: the padded row came out garbled)."""
+    prompts = [llm.chat_prompt("What is the capital of France?"),
+               llm.chat_prompt("Why do I need to drink water before a bladder ultrasound?")]
+    batched = llm.generate(prompts, max_new_tokens=12)
+    assert "Paris" in batched[0]
+    assert batched[0] == llm.generate(prompts[:1], max_new_tokens=12)[0]
