@@ -60,7 +60,7 @@ class PlannerSettings(BaseModel):
 
     graph: str = "ultrasound"
     #: How the baseline maps a subtask to an API: "channel" scores the subtask given each API's
-    #: description (14/16 right on the embedded model), "direct" scores API names (the paper's form).
+    #: description (89 % of probe subtasks right), "direct" scores API names (the paper's form, 29 %).
     selection: Literal["channel", "direct"] = "channel"
     #: Plan "stop" / "that hurts" as their single live-control API instead of decomposing them.
     detect_live_commands: bool = True

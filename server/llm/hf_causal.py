@@ -65,9 +65,9 @@ class HFCausalLM(LLMBackend):
         return f"{head}User: {user}\nAssistant:"
 
     def _encode(self, texts: Sequence[str], padding_side: str) -> dict[str, torch.Tensor]:
-        self.tokenizer.padding_side = padding_side
+        # padding_side per call, not on the shared tokenizer: requests encode from several threads.
         enc = self.tokenizer(list(texts), return_tensors="pt", padding=True, truncation=True,
-                             max_length=self.max_input_tokens, add_special_tokens=False)
+                             max_length=self.max_input_tokens, add_special_tokens=False, padding_side=padding_side)
         return {k: v.to(self.device) for k, v in enc.items()}
 
     def _ids(self, text: str) -> list[int]:

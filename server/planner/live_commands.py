@@ -6,8 +6,8 @@ are live controls: those with no edges, which only ever form single-step plans. 
 (noisy channel) after each such API's description and after one description of a whole examination;
 if a live control explains the request best, the plan is that one step.
 
-Measured on the embedded model over 22 hand-written requests: live-vs-examination right for 19, the
-exact API for 15. The trained robot adapter supersedes this; the agent's own limits never depend on it.
+Measured on the embedded model (``uspilot bench baselines``, 24 probes in data/probes/): live versus
+examination right for 83 %, the exact API for 63 %. The trained robot adapter supersedes this; the agent's own limits never depend on it.
 """
 
 from __future__ import annotations

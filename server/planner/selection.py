@@ -5,9 +5,9 @@ Both choosers only ever return a name or value from the graph, so selection cann
 - ``direct``: P(name | catalogue, subtask) — the paper's LLM+LLM baseline as written. Small models
   carry a strong prior for a few names whatever the subtask.
 - ``channel``: P(subtask | API description) — the noisy-channel form (Min et al., 2022), which removes
-  that prior because every candidate explains the same text. On the embedded 135M model it mapped 14 of
-  16 hand-written paper-style subtasks to the right API (direct: 5 of 12) and 10 of 10 enumerated
-  arguments (direct: 7 of 10); it costs one batched forward over the subtask per choice.
+  that prior because every candidate explains the same text. On the embedded 135M model it maps 89 %
+  of 28 paper-style probe subtasks to the right API (direct: 29 %) and 100 % of 16 enumerated arguments
+  (direct: 56 %) (``uspilot bench baselines``); it costs one batched forward over the subtask per choice.
 """
 
 from __future__ import annotations

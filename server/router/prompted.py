@@ -23,7 +23,8 @@ _INSTRUCTIONS = (
     "Each request is either an action for the robot or a question to answer.\n"
 )
 #: The label text scored for each intent; it follows "This request is". Chosen over "command" /
-#: "question" and over a yes/no prompt: 14 of 18 hand-written probes right versus 8 (bf16).
+#: "question" and over a yes/no prompt (14 of 18 early probes right versus 8). With calibration it
+#: scores 86 % on data/probes/routing.jsonl; uncalibrated it calls everything a question (50 %).
 _LABELS: dict[Intent, str] = {Intent.qa: " a question", Intent.robot: " an action for the robot"}
 _CONTENT_FREE = "N/A"
 
