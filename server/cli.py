@@ -25,6 +25,8 @@ app = typer.Typer(help="USPilot: robotic ultrasound assistant (router, planner, 
                   no_args_is_help=True, pretty_exceptions_enable=False)
 bench_app = typer.Typer(help="Benchmarks that print their figures (ratios, percentiles).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+data_app = typer.Typer(help="Datasets: build the Instruction Set and the Question Set.", no_args_is_help=True)
+app.add_typer(data_app, name="data")
 
 EXIT_BAD_INPUT = 2
 EXIT_UNAVAILABLE = 3
@@ -181,6 +183,31 @@ def bench_baselines(
     report = run_baselines_bench(folder)
     if out:
         out.write_text(json.dumps(report, indent=2))
+    _emit(report)
+
+
+@data_app.command("build")
+def data_build(
+    shared: Annotated[Path | None, typer.Option(help="../shared/data; without it only the Instruction Set is built.")
+                      ] = Path("../shared/data"),
+    instructions_out: Annotated[Path, typer.Option(help="Folder for instruction_set.jsonl.")] = Path(
+        "data/instructions"),
+    questions_out: Annotated[Path, typer.Option(help="Folder for question_set.jsonl.")] = Path("data/build"),
+    seed: Annotated[int, typer.Option(help="Seed of composition and splits.")] = 13,
+) -> None:
+    """Build the datasets reproducibly and print each file's sha256 and counts."""
+    from server.datasets.build import build_all
+    from server.datasets.instructions import DatasetError
+    from shared.graph_io import load_shipped_graph
+
+    if shared is not None and not shared.is_dir():
+        typer.echo(f"uspilot: {shared} not found: building the Instruction Set only", err=True)
+        shared = None
+    try:
+        report = build_all(load_shipped_graph(), shared=shared, instructions_out=instructions_out,
+                           questions_out=questions_out, seed=seed)
+    except (DatasetError, OSError) as exc:
+        _fail(str(exc))
     _emit(report)
 
 

@@ -20,7 +20,7 @@ from shared.plan import Plan, chain_edges, ensure_valid
 #: Workflow order of the examination APIs (the graph's edges all point forward in this list).
 CANONICAL_ORDER = (
     "locate_patient", "position_patient", "change_probe", "apply_gel", "detect_organ", "set_imaging",
-    "breath_hold", "execute_robot", "track_vessel", "doppler_scan", "freeze_image", "segment_organ",
+    "breath_hold", "execute_robot", "track_vessel", "doppler_scan", "segment_organ", "freeze_image",
     "measure_organ", "save_images", "publish_report", "return_home",
 )
 #: The paper's basic examination.
@@ -52,6 +52,12 @@ class ChainSpec:
     only: tuple[str, ...] = field(default_factory=tuple)
 
 
+class NoPathError(ValueError):
+    def __init__(self, source: str, target: str, graph_id: str) -> None:
+        super().__init__(f"no path from {source} to {target} in graph {graph_id!r}")
+        self.source, self.target = source, target
+
+
 def _shortest_path(graph: ApiGraph, source: str, target: str) -> list[str]:
     """Nodes strictly between ``source`` and ``target`` on a shortest directed path."""
     previous: dict[str, str | None] = {source: None}
@@ -65,7 +71,7 @@ def _shortest_path(graph: ApiGraph, source: str, target: str) -> list[str]:
                 previous[nxt] = node
                 queue.append(nxt)
     if target not in previous:
-        raise ValueError(f"no path from {source} to {target} in graph {graph.graph_id!r}")
+        raise NoPathError(source, target, graph.graph_id)
     path, node = [], previous[target]
     while node is not None and node != source:
         path.append(node)
@@ -126,7 +132,16 @@ def build_chain(graph: ApiGraph, spec: ChainSpec) -> list[ApiCall]:
         wanted.discard("doppler_scan")
     if "track_vessel" in wanted and spec.organ not in _enum(graph, "track_vessel", "organ"):
         wanted.discard("track_vessel")
-    chain = chain_apis(graph, wanted)
+    while True:
+        try:
+            chain = chain_apis(graph, wanted)
+            break
+        except NoPathError as exc:
+            # Two extras on parallel branches (e.g. freeze_image and segmentation): drop the optional one.
+            culprit = next((a for a in (exc.source, exc.target) if a in DROP_ORDER), None)
+            if culprit is None:
+                raise
+            wanted.discard(culprit)
     for optional in DROP_ORDER:
         if len(chain) <= MAX_CHAIN:
             break
