@@ -87,7 +87,8 @@ class Composer:
         return (" " + ", ".join(bits)) if bits else ""
 
     def _finish(self, body: str, opener: str, tail: str) -> str:
-        return tidy(body + tail, opener.lower().split(" ")[0] in _QUESTION_OPENERS)
+        asks = any(word.strip(",") in _QUESTION_OPENERS for word in opener.lower().split())
+        return tidy(body + tail, asks)
 
     def examination(self, organ: str, kind: str) -> Draft:
         register = self.rng.choice(REGISTERS)
@@ -109,6 +110,19 @@ class Composer:
         text = self._finish(template.format(**fields), opener, self._tail(extras, department))
         return Draft(text, ChainSpec(kind=kind, organ=organ, side=side, extras=extras, department=department),
                      register, "composed")
+
+    def known_finding(self, organ: str) -> Draft | None:
+        """A symptom-kind request naming a finding by its HPO layperson synonym ("blood in urine")."""
+        findings = self.p["hpo_findings"].get(organ)
+        if not findings:
+            return None
+        register = self.rng.choice(REGISTERS)
+        opener = self._opener(register)
+        template = self.rng.choice(self.p["hpo_templates"][register])
+        extras, department = self._extras(organ), self._department(organ)
+        body = template.format(finding=self.rng.choice(findings), opener=opener, opener_lc=_lc(opener))
+        return Draft(self._finish(body, opener, self._tail(extras, department)),
+                     ChainSpec(kind="symptom", organ=organ, extras=extras, department=department), register, "composed")
 
     def partial(self, organ: str) -> Draft:
         option = self.rng.choice(self.p["partial_templates"])

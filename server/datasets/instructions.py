@@ -26,8 +26,8 @@ MAX_COSINE = 0.95
 SPLIT_FRACTIONS = (("train", 0.7), ("val", 0.1), ("test", 0.2))
 
 #: How many composed drafts of each kind to add to the hand-written ones (before de-duplication).
-COMPOSE_COUNTS = {"direct_seen": 120, "symptom_seen": 120, "partial_seen": 30, "direct_unseen": 45,
-                  "symptom_unseen": 45, "partial_unseen": 8, "single": 70}
+COMPOSE_COUNTS = {"direct_seen": 120, "symptom_seen": 120, "finding_seen": 20, "partial_seen": 30,
+                  "direct_unseen": 45, "symptom_unseen": 45, "finding_unseen": 10, "partial_unseen": 8, "single": 70}
 
 
 class DatasetError(ValueError):
@@ -64,6 +64,8 @@ def compose_drafts(parts: dict[str, Any], seed: int) -> list[Draft]:
         for organ in organs:
             drafts += [composer.examination(organ, "direct") for _ in range(COMPOSE_COUNTS[f"direct_{suffix}"])]
             drafts += [composer.examination(organ, "symptom") for _ in range(COMPOSE_COUNTS[f"symptom_{suffix}"])]
+            findings = (composer.known_finding(organ) for _ in range(COMPOSE_COUNTS[f"finding_{suffix}"]))
+            drafts += [d for d in findings if d is not None]
             drafts += [composer.partial(organ) for _ in range(COMPOSE_COUNTS[f"partial_{suffix}"])]
     for api in SINGLE_APIS:
         drafts += [composer.single(api) for _ in range(COMPOSE_COUNTS["single"])]
