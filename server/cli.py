@@ -25,6 +25,8 @@ app = typer.Typer(help="USPilot: robotic ultrasound assistant (router, planner, 
                   no_args_is_help=True, pretty_exceptions_enable=False)
 bench_app = typer.Typer(help="Benchmarks that print their figures (ratios, percentiles).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+train_app = typer.Typer(help="Train the router (and later adapters and the planner).", no_args_is_help=True)
+app.add_typer(train_app, name="train")
 data_app = typer.Typer(help="Datasets: build the Instruction Set and the Question Set.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 
@@ -50,7 +52,7 @@ def _read_texts(text: str | None, file: Path | None) -> list[str]:
         raw = [(None, text)]
     else:
         try:
-            lines = file.read_text(encoding="utf-8").splitlines()
+            lines = file.read_text(encoding="utf-8").split("\n")  # not splitlines: U+2028 may sit inside JSON strings
         except (OSError, UnicodeDecodeError) as exc:
             _fail(f"cannot read {file}: {exc}")
         raw = []
@@ -209,6 +211,35 @@ def data_build(
     except (DatasetError, OSError) as exc:
         _fail(str(exc))
     _emit(report)
+
+
+@train_app.command("router")
+def train_router_cmd(
+    data: Annotated[Path, typer.Option(help="Question Set built by `uspilot data build`.")] = Path(
+        "data/build/question_set.jsonl"),
+    layer: Annotated[int, typer.Option(help="Hidden-state layer n-L (L = adapter layers).")] = 20,
+    seed: Annotated[int, typer.Option()] = 0,
+    epochs: Annotated[int, typer.Option(min=1)] = 60,
+    eval_limit: Annotated[int, typer.Option(help="Test items scored (0 = all).")] = 1500,
+    threshold: Annotated[float, typer.Option(min=0.0, max=1.0, help="Abstain below this confidence.")] = 0.5,
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train the hidden-state MLP router; writes the checkpoint and a metrics JSON beside it."""
+    from server.llm import get_backend
+    from server.router.hidden_state import SHIPPED
+    from server.settings import get_settings
+    from server.train.router import load_question_set, train_router
+
+    try:
+        rows = load_question_set(data)
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+    llm = get_backend(get_settings().llm)
+    if not 0 < layer <= llm.num_layers:
+        _fail(f"--layer must lie in 1..{llm.num_layers}")
+    ckpt = train_router(llm, rows, layer=layer, seed=seed, epochs=epochs, eval_limit=eval_limit,
+                        threshold=threshold, out=out or SHIPPED)
+    _emit(ckpt.metrics)
 
 
 if __name__ == "__main__":

@@ -51,7 +51,9 @@ def _show(console: Console, client: httpx.Client, kind: str, text: str) -> None:
     routed = client.post("/route", json={"text": text}).raise_for_status().json()
     head = (f"[bold]{kind}[/]: {text}\nroute → [cyan]{routed['intent']}[/] "
             f"{routed['scores']} ({routed['method']}, {routed['timings_ms']['route']:.0f} ms)")
-    if routed["intent"] == "qa":
+    if routed["intent"] == "unsure":
+        body = "the router is unsure (below its calibrated confidence): the user is asked to rephrase"
+    elif routed["intent"] == "qa":
         ans = client.post("/answer", json={"text": text}).raise_for_status().json()
         body = f"answer ({ans['method']}, {ans['timings_ms']['answer']:.0f} ms):\n{ans['text']}"
     else:
@@ -82,8 +84,8 @@ def run_demo(port: int = 0) -> int:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300.0) as client:
             health = _wait_healthy(client, proc, console)
             console.print(f"server up: {health}")
-            console.print("[dim]These are the prompted baselines on the 135M embedded model; the trained "
-                          "router, adapters and LLMEG planner replace them as defaults.[/]")
+            console.print("[dim]Router: the trained hidden-state MLP. Planner and QA: the paper's prompted "
+                          "baselines on the 135M embedded model, until the adapters and LLMEG land.[/]")
             for kind, text in SAMPLES:
                 _show(console, client, kind, text)
     except (RuntimeError, httpx.HTTPError) as exc:

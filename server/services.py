@@ -8,9 +8,10 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from server.llm import LLMBackend, get_backend
+from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.prompted import PromptedPlanner
 from server.qa.base_answer import BaseModelQA
+from server.router.hidden_state import SHIPPED, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
 from server.settings import MAX_REQUEST_CHARS, Settings
 from shared.api_graph import ApiGraph
@@ -71,7 +72,7 @@ class Services:
     settings: Settings
     llm: LLMBackend
     graph: ApiGraph
-    router: PromptedRouter
+    router: HiddenStateRouter | PromptedRouter
     planner: PromptedPlanner
     qa: BaseModelQA
 
@@ -100,12 +101,23 @@ class Services:
                           timings_ms=timings)
 
 
+def build_router(settings: Settings, llm: LLMBackend) -> HiddenStateRouter | PromptedRouter:
+    """The configured router; the trained one needs its checkpoint and a backend with hidden states."""
+    if settings.router.method == "zero-shot":
+        return PromptedRouter(llm)
+    path = settings.router.checkpoint or SHIPPED
+    if not path.is_file():
+        raise ModelNotAvailableError(f"router checkpoint {path} is missing: train one with `uspilot train router` "
+                                     "or set USPILOT_ROUTER__METHOD=zero-shot")
+    return HiddenStateRouter(llm, RouterCheckpoint.load(path))
+
+
 def build_services(settings: Settings) -> Services:
     """Load the model (once per process) and the graph, and wire the prompted baselines to them."""
     llm = get_backend(settings.llm)
     graph = load_shipped_graph(settings.planner.graph)
     return Services(
-        settings=settings, llm=llm, graph=graph, router=PromptedRouter(llm),
+        settings=settings, llm=llm, graph=graph, router=build_router(settings, llm),
         planner=PromptedPlanner(llm, graph, max_subtasks=settings.planner.max_subtasks,
                                 subtask_tokens=settings.planner.subtask_tokens,
                                 selection=settings.planner.selection,

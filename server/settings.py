@@ -55,6 +55,14 @@ class LLMSettings(BaseModel):
     max_input_tokens: int = Field(default=2048, ge=64)
 
 
+class RouterSettings(BaseModel):
+    """Which router serves /route: the trained hidden-state MLP (default) or the zero-shot baseline."""
+
+    method: Literal["hidden-state", "zero-shot"] = "hidden-state"
+    #: None means the checkpoint shipped in server/router/weights/.
+    checkpoint: Path | None = None
+
+
 class PlannerSettings(BaseModel):
     """The prompted LLM+LLM baseline planner (the trained LLMEG planner arrives later)."""
 
@@ -83,6 +91,7 @@ class Settings(BaseSettings):
     redis_url: str = "redis://127.0.0.1:6379/0"
     redis_prefix: str = "uspilot"
     llm: LLMSettings = Field(default_factory=LLMSettings)
+    router: RouterSettings = Field(default_factory=RouterSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     answer: AnswerSettings = Field(default_factory=AnswerSettings)
 

@@ -24,7 +24,7 @@ DEFAULT_PROBES = Path(__file__).resolve().parents[2] / "data" / "probes"
 
 
 def _rows(path: Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").split("\n") if line.strip()]
 
 
 def _timed(fn: Callable[..., Any], *args: Any) -> tuple[Any, float]:

@@ -42,7 +42,7 @@ class Labelled:
 
 def load_handwritten(path: Path) -> list[Draft]:
     drafts = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+    for number, line in enumerate(path.read_text(encoding="utf-8").split("\n"), 1):
         if not line.strip():
             continue
         try:

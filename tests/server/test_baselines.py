@@ -37,9 +37,16 @@ def test_request_text_bounds() -> None:
         check_request_text(42)
 
 
+@pytest.fixture(scope="module")
+def zero_shot(services: Services):  # type: ignore[no-untyped-def]
+    from server.router.prompted import PromptedRouter
+
+    return PromptedRouter(services.llm)
+
+
 @pytest.mark.model
-def test_router_scores_are_a_distribution(services: Services) -> None:
-    result = services.route("Please examine my thyroid")
+def test_router_scores_are_a_distribution(zero_shot) -> None:  # type: ignore[no-untyped-def]
+    result = zero_shot.route("Please examine my thyroid")
     assert set(result.scores) == {"qa", "robot"}
     assert sum(result.scores.values()) == pytest.approx(1.0, abs=1e-4)
     assert result.intent.value == max(result.scores, key=result.scores.get)
@@ -47,9 +54,9 @@ def test_router_scores_are_a_distribution(services: Services) -> None:
 
 
 @pytest.mark.model
-def test_router_separates_a_plain_question_from_a_scan_command(services: Services) -> None:
-    question = services.route("What is the capital of France?")
-    command = services.route("Scan the patient's liver and send the report to hepatology.")
+def test_router_separates_a_plain_question_from_a_scan_command(zero_shot) -> None:  # type: ignore[no-untyped-def]
+    question = zero_shot.route("What is the capital of France?")
+    command = zero_shot.route("Scan the patient's liver and send the report to hepatology.")
     assert question.intent == Intent.qa
     assert command.intent == Intent.robot
     assert command.scores["robot"] > question.scores["robot"] + 0.3

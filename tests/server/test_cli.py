@@ -25,7 +25,7 @@ def test_route_prints_one_json_object() -> None:
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == 1
     obj = json.loads(lines[0])
-    assert obj["intent"] == "qa" and set(obj["scores"]) == {"qa", "robot"}
+    assert obj["intent"] == "qa" and set(obj["scores"]) == {"general", "medical", "robot"}
 
 
 @pytest.mark.model

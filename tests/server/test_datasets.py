@@ -22,7 +22,7 @@ COMMITTED = PROJECT_DATA / "instructions" / INSTRUCTION_SET
 
 @pytest.fixture(scope="module")
 def rows() -> list[dict]:
-    return [json.loads(line) for line in COMMITTED.read_text(encoding="utf-8").splitlines()]
+    return [json.loads(line) for line in COMMITTED.read_text(encoding="utf-8").split("\n") if line.strip()]
 
 
 def test_size_and_provenance(rows: list[dict]) -> None:

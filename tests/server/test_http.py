@@ -13,14 +13,15 @@ def test_health_reports_model_graph_and_redis(client: TestClient) -> None:
     assert body["status"] == "ok" and body["redis"] is True
     assert body["model"].startswith("embedded:SmolLM2")
     assert body["graph_id"] == "ultrasound"
-    assert body["methods"] == {"route": "zero-shot-prompted", "plan": "llm+llm-prompted:channel", "answer": "base-model"}
+    assert body["methods"] == {"route": "hidden-state-mlp", "plan": "llm+llm-prompted:channel", "answer": "base-model"}
 
 
 def test_route_endpoint(client: TestClient) -> None:
     resp = client.post("/route", json={"text": "What is the capital of France?"})
     assert resp.status_code == 200
     body = resp.json()
-    assert body["intent"] == "qa" and set(body["scores"]) == {"qa", "robot"}
+    assert body["intent"] == "qa" and set(body["scores"]) == {"general", "medical", "robot"}
+    assert body["scores"]["general"] == max(body["scores"].values())
     assert body["timings_ms"]["route"] > 0
 
 

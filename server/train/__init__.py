@@ -1,0 +1,1 @@
+"""Training commands: ``uspilot train router`` (and, later, adapters and the planner)."""
