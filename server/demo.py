@@ -32,7 +32,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait_healthy(client: httpx.Client, proc: subprocess.Popen, console: Console) -> dict:
+def _wait_healthy(client: httpx.Client, proc: subprocess.Popen) -> dict:
     deadline = time.monotonic() + _STARTUP_S
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -82,7 +82,7 @@ def run_demo(port: int = 0) -> int:
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env)
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300.0) as client:
-            health = _wait_healthy(client, proc, console)
+            health = _wait_healthy(client, proc)
             console.print(f"server up: {health}")
             console.print("[dim]Router: the trained hidden-state MLP. Planner and QA: the paper's prompted "
                           "baselines on the 135M embedded model, until the adapters and LLMEG land.[/]")
