@@ -242,5 +242,93 @@ def train_router_cmd(
     _emit(ckpt.metrics)
 
 
+@train_app.command("planner")
+def train_planner_cmd(
+    graph: Annotated[str, typer.Option(help="A shipped graph name (ultrasound) or a graph JSON path.")] = "ultrasound",
+    data: Annotated[Path, typer.Option(help="Instruction Set JSONL, or a GNN4TaskPlan/TaskBench folder.")] = Path(
+        "data/instructions/instruction_set.jsonl"),
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+    features: Annotated[str, typer.Option(help="Vertex/subtask features: minilm, llm or llm+minilm.")] = "minilm",
+    epochs: Annotated[int, typer.Option(min=1)] = 60,
+    lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
+    batch_size: Annotated[int, typer.Option(min=1)] = 64,
+    seed: Annotated[int, typer.Option()] = 0,
+    directed: Annotated[bool, typer.Option(help="Edge-direction-aware encoder (DirGNN).")] = False,
+) -> None:
+    """Train the LLMEG planner; writes the checkpoint and a metrics JSON beside it."""
+    from server.planner.samples import DatasetFormatError, load_plan_dataset
+    from server.settings import get_settings
+    from server.train.planner import SHIPPED, train_planner
+    from shared.errors import GraphFormatError, GraphNotFoundError
+
+    if features not in ("minilm", "llm", "llm+minilm"):
+        _fail("--features must be minilm, llm or llm+minilm")
+    try:
+        api_graph = _load_any_graph(graph)
+        dataset = load_plan_dataset(data, api_graph)
+    except (GraphFormatError, GraphNotFoundError, DatasetFormatError) as exc:
+        _fail(str(exc))
+    settings = get_settings()
+    llm = None
+    if features != "minilm":
+        from server.llm import get_backend
+
+        llm = get_backend(settings.llm)
+    from server.planner.llmeg.training import TrainConfig
+
+    cfg = TrainConfig(epochs=epochs, lr=lr, batch_size=batch_size, seed=seed, directed=directed)
+    try:
+        ckpt = train_planner(api_graph if data.is_file() else dataset.graph, dataset, out=out or SHIPPED, cfg=cfg,
+                             features_source=features, llm=llm, cache_dir=settings.llm.cache_dir)  # type: ignore[arg-type]
+    except ValueError as exc:
+        _fail(str(exc))
+    _emit({k: v for k, v in ckpt.metrics.items() if k != "history"})
+
+
+def _load_any_graph(name_or_path: str):  # type: ignore[no-untyped-def]
+    from shared.graph_io import load_graph, load_shipped_graph
+
+    path = Path(name_or_path)
+    return load_graph(path) if path.suffix == ".json" or path.is_file() else load_shipped_graph(name_or_path)
+
+
+@bench_app.command("plan")
+def bench_plan(
+    dataset: Annotated[Path, typer.Option(help="GNN4TaskPlan/TaskBench folder or the Instruction Set JSONL.")] = Path(
+        "../shared/data/gnn4taskplan/ultratool"),
+    steps: Annotated[str, typer.Option(help="Subtasks: oracle, oracle_masked or llm.")] = "oracle_masked",
+    methods: Annotated[str | None, typer.Option(help="Comma-separated subset of the methods.")] = None,
+    limit: Annotated[int | None, typer.Option(min=1, help="Score only the first N test samples.")] = None,
+    epochs: Annotated[int, typer.Option(min=1)] = 60,
+    lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
+    seed: Annotated[int, typer.Option()] = 0,
+    transfer_from: Annotated[Path | None, typer.Option(help="Also test LLMEG trained on this dataset only.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """All planners on the same data and subtasks: node/link F1, accuracy, hallucination, ms per sample."""
+    from server.bench.plan import BenchError, run_plan_bench
+    from server.llm import get_backend
+    from server.planner.llmeg.training import TrainConfig
+    from server.planner.samples import DatasetFormatError
+    from server.settings import get_settings
+
+    if steps not in ("oracle", "oracle_masked", "llm"):
+        _fail("--steps must be oracle, oracle_masked or llm")
+    if not dataset.exists():
+        _fail(f"{dataset} not found (the benchmark datasets live in ../shared/data/gnn4taskplan)")
+    settings = get_settings()
+    try:
+        report = run_plan_bench(dataset, steps=steps, methods=methods.split(",") if methods else None,  # type: ignore[arg-type]
+                                limit=limit, cfg=TrainConfig(epochs=epochs, lr=lr, seed=seed),
+                                transfer_from=transfer_from, llm_factory=lambda: get_backend(settings.llm),
+                                cache_dir=settings.llm.cache_dir, progress=not as_json)
+    except (BenchError, DatasetFormatError) as exc:
+        _fail(str(exc))
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
+
+
 if __name__ == "__main__":
     app()

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from server.llm.base import LLMBackend
+from server.planner.arguments import fill_args
 from server.planner.live_commands import LiveCommandDetector
 from server.planner.selection import Selection, make_chooser
 from server.planner.subtasks import decompose
@@ -47,23 +48,7 @@ class PromptedPlanner:
         self.method = f"{METHOD}:{selection}"
 
     def fill_args(self, request: str, subtask: str, api: str) -> dict[str, Any]:
-        """Arguments for ``api``: enumerated values chosen by likelihood, defaults for the rest.
-
-        A required number without a default gets the middle of its range, which the schema admits;
-        reading numbers out of the request is left to the trained planner.
-        """
-        schema = self.graph.spec(api).params
-        required = set(schema.get("required", []))
-        args: dict[str, Any] = {}
-        for name, prop in schema.get("properties", {}).items():
-            if "enum" in prop:
-                args[name] = self.chooser.choose_value(request, subtask, api, name, prop["enum"])
-            elif "default" in prop:
-                args[name] = prop["default"]
-            elif name in required and "minimum" in prop and "maximum" in prop:
-                mid = (prop["minimum"] + prop["maximum"]) / 2
-                args[name] = int(mid) if prop.get("type") == "integer" else mid
-        return args
+        return fill_args(self.chooser, self.graph, request, subtask, api)
 
     def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
         t0 = time.perf_counter()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 from server.llm.base import LLMBackend
 
@@ -28,10 +29,18 @@ _STEP = re.compile(r"Step\s*\d+\s*[.:)]\s*", re.IGNORECASE)
 _DONE = re.compile(r"^\s*done\b", re.IGNORECASE)
 
 
-def decomposition_prompt(request: str) -> str:
-    """The few-shot completion prompt whose continuation is the numbered subtask text."""
-    shots = "".join(f"Request: {r}\nSteps: {s}\n\n" for r, s in _EXAMPLES)
-    return f"{_HEADER}{shots}Request: {request.strip()}\nSteps: {_OPENING}"
+def decomposition_prompt(request: str, examples: Sequence[tuple[str, str]] = _EXAMPLES, header: str = _HEADER) -> str:
+    """The few-shot completion prompt whose continuation is the numbered subtask text.
+
+    Other domains (UltraTool, TMDB) pass their own examples and header, written in the same format.
+    """
+    shots = "".join(f"Request: {r}\nSteps: {s}\n\n" for r, s in examples)
+    return f"{header}{shots}Request: {request.strip()}\nSteps: {_OPENING}"
+
+
+def format_steps(subtasks: Sequence[str]) -> str:
+    """Subtasks in the "Step 1. … Step N. Done" form the examples use (without the leading "Step 1.")."""
+    return " ".join(f"Step {i}. {s.rstrip('.')}." for i, s in enumerate([*subtasks, "Done"], 1)).rstrip(".")
 
 
 def parse_subtasks(text: str, limit: int) -> list[str]:
@@ -53,9 +62,9 @@ def parse_subtasks(text: str, limit: int) -> list[str]:
 
 
 def decompose(llm: LLMBackend, request: str, *, limit: int, max_new_tokens: int,
-              adapter: str | None = None) -> tuple[list[str], str]:
-    """(subtasks, raw step text) for one request."""
-    continuation = llm.generate([decomposition_prompt(request)], max_new_tokens=max_new_tokens,
+              adapter: str | None = None, prompt: str | None = None) -> tuple[list[str], str]:
+    """(subtasks, raw step text) for one request (``prompt``: a ready prompt from :func:`decomposition_prompt`)."""
+    continuation = llm.generate([prompt or decomposition_prompt(request)], max_new_tokens=max_new_tokens,
                                 adapter=adapter, stop=["Done", "\nRequest:", "\n\n"])[0]
     raw = f"{_OPENING} {continuation}"
     return parse_subtasks(raw, limit), raw

@@ -1,0 +1,136 @@
+"""The subgraph generator: a selected vertex set → an executable chain, confined to the graph's edges.
+
+Each step extends the chain only with a selected vertex that the last one has an edge to, so a plan can
+never hold an API or a link the graph lacks: zero hallucination by construction, whatever the scorer
+says. The scorer (the LLM conditioned on the subtasks, or the selector's own subtask alignment) only
+ranks the allowed candidates; a small beam keeps the best-covering, best-scored chains.
+
+When no selected vertex is reachable from the chain's end:
+- ``restart=True`` (benchmarks on foreign graphs) begins a new chain, with no link between the two;
+- ``restart=False`` (robot plans, which must be one connected chain) stops there, and the vertices
+  left out are reported so the caller can say so.
+
+The paper's "w/o subgraph" baseline, :func:`dfs_order`, walks the graph depth-first from the most
+probable source instead and never consults the subtasks.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+from shared.api_graph import ApiGraph
+
+#: log-scores of ``candidates`` as the next vertex after ``path`` (position ``len(path)``).
+CandidateScorer = Callable[[Sequence[str], Sequence[str]], Sequence[float]]
+
+
+@dataclass(frozen=True)
+class OrderedPlan:
+    nodes: tuple[str, ...]
+    links: tuple[tuple[str, str], ...]
+    dropped: tuple[str, ...] = ()
+
+
+@dataclass
+class _Beam:
+    path: list[str] = field(default_factory=list)
+    links: list[tuple[str, str]] = field(default_factory=list)
+    score: float = 0.0
+    closed: bool = False
+
+
+def _allowed(beam: _Beam, selected: Sequence[str], graph: ApiGraph, restart: bool) -> tuple[list[str], bool]:
+    """(candidates, joins_by_edge) for the next position of ``beam``."""
+    remaining = [v for v in selected if v not in beam.path]
+    if not beam.path:
+        return remaining, False
+    following = set(graph.successors(beam.path[-1]))
+    linked = [v for v in remaining if v in following]
+    if linked:
+        return linked, True
+    return (remaining, False) if restart else ([], False)
+
+
+def generate_subgraph(selected: Sequence[str], graph: ApiGraph, scorer: CandidateScorer, *, beam_width: int = 3,
+                      restart: bool = False) -> OrderedPlan:
+    """Order ``selected`` into a chain whose every link is a graph edge."""
+    selected = list(dict.fromkeys(selected))
+    unknown = [v for v in selected if not graph.has_api(v)]
+    if unknown:
+        raise ValueError(f"selected vertices are not in graph {graph.graph_id!r}: {unknown}")
+    beams = [_Beam()]
+    for _ in range(len(selected)):
+        grown: list[_Beam] = []
+        for beam in beams:
+            if beam.closed:
+                grown.append(beam)
+                continue
+            candidates, joined = _allowed(beam, selected, graph, restart)
+            if not candidates:
+                grown.append(_Beam(beam.path, beam.links, beam.score, closed=True))
+                continue
+            scores = list(scorer(beam.path, candidates))
+            for vertex, score in zip(candidates, scores, strict=True):
+                links = beam.links + ([(beam.path[-1], vertex)] if joined else [])
+                grown.append(_Beam(beam.path + [vertex], links, beam.score + float(score)))
+        # Coverage first (a dropped API is worse than an unlikely order), then the summed log-score.
+        beams = sorted(grown, key=lambda b: (len(b.path), b.score), reverse=True)[:beam_width]
+    best = beams[0]
+    return OrderedPlan(nodes=tuple(best.path), links=tuple(best.links),
+                       dropped=tuple(v for v in selected if v not in best.path))
+
+
+def dfs_order(selected: Sequence[str], graph: ApiGraph, priority: Mapping[str, float]) -> OrderedPlan:
+    """The paper's "w/o subgraph" variant: depth-first over the selected vertices along graph edges.
+
+    Starts at the most probable vertex that no other selected vertex points to (the most probable
+    overall when every one has such a predecessor), visits successors most-probable-first, and restarts
+    from the next unvisited source when a branch ends. Links are the DFS tree edges.
+    """
+    selected = list(dict.fromkeys(selected))
+    chosen = set(selected)
+    rank = sorted(selected, key=lambda v: priority.get(v, -math.inf), reverse=True)
+    sources = [v for v in rank if not any(p in chosen for p in graph.predecessors(v))]
+    order: list[str] = []
+    links: list[tuple[str, str]] = []
+
+    def visit(vertex: str) -> None:
+        order.append(vertex)
+        for nxt in sorted((s for s in graph.successors(vertex) if s in chosen),
+                          key=lambda v: priority.get(v, -math.inf), reverse=True):
+            if nxt not in order:
+                links.append((vertex, nxt))
+                visit(nxt)
+
+    for start in sources + rank:
+        if start not in order:
+            visit(start)
+    return OrderedPlan(nodes=tuple(order), links=tuple(links))
+
+
+def alignment_scorer(step_log_probs: Sequence[Mapping[str, float]]) -> CandidateScorer:
+    """Scores vertex v at position k by log p(v | subtask k): the selector's own alignment (no LLM call).
+
+    Positions past the last subtask reuse the last one.
+    """
+
+    def score(path: Sequence[str], candidates: Sequence[str]) -> list[float]:
+        row = step_log_probs[min(len(path), len(step_log_probs) - 1)]
+        return [row.get(c, -30.0) for c in candidates]
+
+    return score
+
+
+def combined_scorer(parts: Sequence[tuple[float, CandidateScorer]]) -> CandidateScorer:
+    """A weighted sum of scorers."""
+
+    def score(path: Sequence[str], candidates: Sequence[str]) -> list[float]:
+        total = [0.0] * len(candidates)
+        for weight, part in parts:
+            for i, value in enumerate(part(path, candidates)):
+                total[i] += weight * float(value)
+        return total
+
+    return score

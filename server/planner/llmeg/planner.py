@@ -1,0 +1,165 @@
+"""The LLMEG planner behind /plan: decompose → embed → select → order → arguments → a checked Plan.
+
+The order is generated inside the graph (``order.py``), so every plan this produces uses only graph
+APIs and graph edges; it is validated against the graph again before anything reaches the robot.
+Live-control requests ("stop", "that hurts") are recognised first and planned as their single API,
+exactly as the prompted baseline does.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+
+from server.llm.base import LLMBackend
+from server.planner.arguments import fill_args
+from server.planner.live_commands import LiveCommandDetector
+from server.planner.llmeg.checkpoint import PlannerCheckpoint
+from server.planner.llmeg.features import CachedFeatures
+from server.planner.llmeg.order import (CandidateScorer, OrderedPlan, alignment_scorer, combined_scorer, dfs_order,
+                                        generate_subgraph)
+from server.planner.llmeg.selector import GraphSelector, Selection
+from server.planner.prompted import PlannerOutput
+from server.planner.selection import make_chooser, spoken
+from server.planner.subtasks import decompose
+from shared.api_graph import ApiCall, ApiGraph
+from shared.plan import Plan, chain_edges
+
+METHOD = "llmeg"
+OrderMode = Literal["llm", "aligned", "dfs"]
+Outcome = Literal["failed", "interrupted"]
+
+
+class ReplanError(ValueError):
+    """A replanning request that does not fit the plan (step out of range, empty plan)."""
+
+
+def llm_order_scorer(llm: LLMBackend, request: str, subtasks: Sequence[str]) -> CandidateScorer:
+    """The LLM's choice of the next API given the request, its subtasks and the chain so far.
+
+    Log-probabilities are normalised over the allowed candidates, so the scorer ranks exactly the
+    choices the graph permits. The numbered subtasks form a shared prefix whose KV states are reused.
+    """
+    lines = "\n".join(f"{i}. {s}" for i, s in enumerate(subtasks, 1))
+    prefix = f"Request: {request}\nSubtasks:\n{lines}\nTools called, in order:"
+
+    def score(path: Sequence[str], candidates: Sequence[str]) -> list[float]:
+        context = "".join(f"{spoken(p)}," for p in path)
+        raw = llm.score(context, [spoken(c) for c in candidates], prefix=prefix)
+        top = max(raw)
+        norm = top + math.log(sum(math.exp(r - top) for r in raw))
+        return [r - norm for r in raw]
+
+    return score
+
+
+class LLMEGPlanner:
+    """A trained LLMEG selector bound to one graph, with the LLM for subtasks, order and arguments."""
+
+    def __init__(self, llm: LLMBackend, graph: ApiGraph, checkpoint: PlannerCheckpoint, features: CachedFeatures, *,
+                 max_subtasks: int, subtask_tokens: int, order: OrderMode = "llm", beam_width: int = 3,
+                 detect_live_commands: bool = True) -> None:
+        checkpoint.check_graph(graph)
+        self.llm = llm
+        self.graph = graph
+        self.selector = GraphSelector(checkpoint.build(), graph, features, checkpoint.threshold)
+        self.order_mode = order
+        self.beam_width = beam_width
+        self.max_subtasks = max_subtasks
+        self.subtask_tokens = subtask_tokens
+        self.chooser = make_chooser("channel", llm, graph)
+        self.live = LiveCommandDetector(llm, graph) if detect_live_commands else None
+        self.method = f"{METHOD}:{order}"
+
+    # -- the stages ------------------------------------------------------------------------------
+    def order(self, request: str, subtasks: Sequence[str], selection: Selection, *, restart: bool = False) -> OrderedPlan:
+        if self.order_mode == "dfs":
+            priority = dict(zip(self.selector.names, selection.request_probs().tolist()))
+            return dfs_order(selection.selected, self.graph, priority)
+        aligned = alignment_scorer(self.selector.step_log_probs(selection))
+        scorer = aligned if self.order_mode == "aligned" else combined_scorer(
+            [(1.0, aligned), (1.0, llm_order_scorer(self.llm, request, subtasks))])
+        return generate_subgraph(selection.selected, self.graph, scorer, beam_width=self.beam_width, restart=restart)
+
+    def subtask_for(self, selection: Selection, subtasks: Sequence[str], api: str) -> str:
+        """The subtask that asked for ``api`` most strongly (its arguments are read from that one)."""
+        column = selection.probs[:, self.selector.names.index(api)]
+        return subtasks[int(torch.argmax(column))]
+
+    def calls(self, request: str, subtasks: Sequence[str], selection: Selection, nodes: Sequence[str]) -> list[ApiCall]:
+        return [ApiCall(api=api, args=fill_args(self.chooser, self.graph, request,
+                                                 self.subtask_for(selection, subtasks, api), api)) for api in nodes]
+
+    # -- planning --------------------------------------------------------------------------------
+    def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
+        t0 = time.perf_counter()
+        if self.live is not None and (api := self.live.detect(request)) is not None:
+            subtask = self.graph.spec(api).description
+            plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=[subtask],
+                        steps=[ApiCall(api=api, args=self.graph.defaults(api))], planner=self.method)
+            return PlannerOutput(plan=plan, raw_subtasks=f"Step 1. {subtask} Step 2. Done",
+                                 timings_ms={"live_check": (time.perf_counter() - t0) * 1e3})
+        t1 = time.perf_counter()
+        subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks, max_new_tokens=self.subtask_tokens,
+                                  adapter=adapter)
+        subtasks = subtasks or [request]
+        t2 = time.perf_counter()
+        self.selector.features.encode([*subtasks, request])
+        t3 = time.perf_counter()
+        selection = self.selector.select(request, subtasks)
+        t4 = time.perf_counter()
+        ordered = self.order(request, subtasks, selection)
+        t5 = time.perf_counter()
+        steps = self.calls(request, subtasks, selection, ordered.nodes)
+        t6 = time.perf_counter()
+        plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=list(subtasks), steps=steps,
+                    edges=chain_edges(len(steps)), planner=self.method)
+        timings = {"live_check": t1 - t0, "decompose": t2 - t1, "embed": t3 - t2, "select": t4 - t3,
+                   "order": t5 - t4, "arguments": t6 - t5}
+        return PlannerOutput(plan=plan, raw_subtasks=raw, timings_ms={k: v * 1e3 for k, v in timings.items()})
+
+    def replan(self, plan: Plan, step_index: int, outcome: Outcome, reason: str = "") -> PlannerOutput:
+        """The rest of ``plan`` after step ``step_index`` was interrupted or failed.
+
+        - interrupted: resume at the interrupted step (it did not finish), keeping its arguments;
+        - failed: the reason is read as a subtask. If it points at an earlier step of the plan ("the
+          patient moved" → locate again), resume there; if it points at an API the plan lacks but
+          the graph lets run before one of the steps so far (e.g. gel before re-detecting the organ),
+          insert it there; otherwise retry the failed step.
+        The result is a chain inside the graph, validated like any plan.
+        """
+        if not plan.steps:
+            raise ReplanError("the plan has no steps to resume")
+        if not 0 <= step_index < len(plan.steps):
+            raise ReplanError(f"step_index {step_index} is outside the plan's {len(plan.steps)} steps")
+        start, prefix = step_index, []
+        if outcome == "failed" and reason.strip():
+            start, prefix = self._recovery_point(plan, step_index, reason.strip())
+        steps = prefix + list(plan.steps[start:])
+        subtasks = plan.subtasks[start:] if len(plan.subtasks) == len(plan.steps) else list(plan.subtasks)
+        new = Plan(request=plan.request, graph_id=plan.graph_id, subtasks=subtasks, steps=steps,
+                   edges=chain_edges(len(steps)), planner=f"{self.method}:replan")
+        note = f"{outcome} at step {step_index} ({plan.steps[step_index].api}); resume at step {start}"
+        return PlannerOutput(plan=new, raw_subtasks=note + (f", first {prefix[0].api}" if prefix else ""))
+
+    def _recovery_point(self, plan: Plan, step_index: int, reason: str) -> tuple[int, list[ApiCall]]:
+        selection = self.selector.select(plan.request, [reason])
+        probs = dict(zip(self.selector.names, selection.request_probs().tolist()))
+        done = [s.api for s in plan.steps[:step_index + 1]]
+        ranked = sorted(probs, key=probs.__getitem__, reverse=True)
+        for api in ranked:
+            if probs[api] < self.selector.threshold:
+                break
+            if api in done:
+                return done.index(api), []
+            # A new API fits before step j when the graph allows api → step j and step j-1 → api.
+            for j in range(step_index, -1, -1):
+                before_ok = j == 0 or self.graph.has_edge(done[j - 1], api)
+                if self.graph.has_edge(api, done[j]) and before_ok:
+                    call = ApiCall(api=api, args=fill_args(self.chooser, self.graph, plan.request, reason, api))
+                    return j, [call]
+        return step_index, []

@@ -1,0 +1,82 @@
+"""Running a trained LLMEG model: subtasks in, per-subtask vertex probabilities and a selected set out."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from server.planner.llmeg.features import CachedFeatures, vertex_text
+from server.planner.llmeg.model import LLMEG, graph_edge_index
+from shared.api_graph import ApiGraph
+
+
+def step_inputs(features: CachedFeatures, request: str, subtasks: Sequence[str]) -> torch.Tensor:
+    """e_w for each subtask: its embedding beside the whole request's, (S, 2·dim).
+
+    The request carries what a terse subtask leaves out ("check it" — check what?).
+    """
+    vectors = features.encode([*subtasks, request])
+    return torch.cat([vectors[:-1], vectors[-1:].expand(len(subtasks), -1)], dim=-1)
+
+
+def vertex_inputs(features: CachedFeatures, graph: ApiGraph) -> torch.Tensor:
+    return features.encode([vertex_text(a.name, a.description) for a in graph.apis])
+
+
+@dataclass
+class Selection:
+    """The selector's view of one request."""
+
+    probs: torch.Tensor  # (S, N) p(vertex | subtask)
+    selected: list[str]
+
+    def request_probs(self) -> torch.Tensor:
+        return self.probs.max(dim=0).values
+
+
+def select_vertices(probs: torch.Tensor, names: Sequence[str], threshold: float) -> list[str]:
+    """Each subtask's most probable vertex, plus any other vertex whose probability reaches ``threshold``.
+
+    A subtask asks for one API, so its best vertex is always taken; the calibrated threshold decides
+    when a subtask asks for a second one. Returned in subtask order, extras after.
+    """
+    chosen = list(dict.fromkeys(names[int(i)] for i in probs.argmax(dim=1)))
+    best = probs.max(dim=0).values
+    extras = [names[i] for i in torch.argsort(best, descending=True).tolist()
+              if best[i] >= threshold and names[i] not in chosen]
+    return chosen + extras
+
+
+class GraphSelector:
+    """A model bound to one graph: e_g is computed once here, so each request runs the decoder only."""
+
+    def __init__(self, model: LLMEG, graph: ApiGraph, features: CachedFeatures, threshold: float) -> None:
+        self.model = model.eval()
+        self.graph = graph
+        self.features = features
+        self.threshold = threshold
+        self.names = graph.names()
+        index = {n: i for i, n in enumerate(self.names)}
+        edges = [(index[e.source], index[e.target]) for e in graph.edges]
+        edge_index = graph_edge_index(edges, len(self.names), directed=model.cfg.directed)
+        with torch.inference_mode():
+            self.vertices = model.vertex_embeddings(vertex_inputs(features, graph), edge_index)
+
+    def probs_from_inputs(self, steps: torch.Tensor) -> torch.Tensor:
+        """(S, N) probabilities from precomputed e_w rows (the part the 2 ms budget covers)."""
+        with torch.inference_mode():
+            return torch.sigmoid(self.model.step_logits(self.vertices, steps))
+
+    def select(self, request: str, subtasks: Sequence[str], threshold: float | None = None) -> Selection:
+        subtasks = list(subtasks) or [request]
+        probs = self.probs_from_inputs(step_inputs(self.features, request, subtasks))
+        chosen = select_vertices(probs, self.names, self.threshold if threshold is None else threshold)
+        return Selection(probs=probs, selected=chosen)
+
+    def step_log_probs(self, selection: Selection) -> list[dict[str, float]]:
+        """log p(v | subtask k) for the selected vertices, per subtask (the alignment scorer's input)."""
+        index = {n: i for i, n in enumerate(self.names)}
+        logp = selection.probs.clamp_min(1e-9).log()
+        return [{v: float(row[index[v]]) for v in selection.selected} for row in logp]
