@@ -9,6 +9,9 @@ import time
 from dataclasses import dataclass, field
 
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
+from server.planner.llmeg.checkpoint import CheckpointError, PlannerCheckpoint
+from server.planner.llmeg.features import build_features
+from server.planner.llmeg.planner import LLMEGPlanner
 from server.planner.prompted import PromptedPlanner
 from server.qa.base_answer import BaseModelQA
 from server.router.hidden_state import SHIPPED, HiddenStateRouter, RouterCheckpoint
@@ -73,7 +76,7 @@ class Services:
     llm: LLMBackend
     graph: ApiGraph
     router: HiddenStateRouter | PromptedRouter
-    planner: PromptedPlanner
+    planner: LLMEGPlanner | PromptedPlanner
     qa: BaseModelQA
 
     def route(self, text: str) -> RouteResult:
@@ -112,15 +115,31 @@ def build_router(settings: Settings, llm: LLMBackend) -> HiddenStateRouter | Pro
     return HiddenStateRouter(llm, RouterCheckpoint.load(path))
 
 
+def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEGPlanner | PromptedPlanner:
+    """The configured planner; LLMEG needs a checkpoint trained on this very graph."""
+    cfg = settings.planner
+    if cfg.method == "prompted":
+        return PromptedPlanner(llm, graph, max_subtasks=cfg.max_subtasks, subtask_tokens=cfg.subtask_tokens,
+                               selection=cfg.selection, detect_live_commands=cfg.detect_live_commands)
+    from server.train.planner import SHIPPED
+
+    path = cfg.checkpoint or SHIPPED
+    try:
+        checkpoint = PlannerCheckpoint.load(path)
+        features = build_features(checkpoint.features, llm, settings.llm.cache_dir)  # type: ignore[arg-type]
+        return LLMEGPlanner(llm, graph, checkpoint, features, max_subtasks=cfg.max_subtasks,
+                            subtask_tokens=cfg.subtask_tokens, order=cfg.order, beam_width=cfg.beam_width,
+                            detect_live_commands=cfg.detect_live_commands)
+    except CheckpointError as exc:
+        raise ModelNotAvailableError(f"{exc}; or set USPILOT_PLANNER__METHOD=prompted") from None
+
+
 def build_services(settings: Settings) -> Services:
-    """Load the model (once per process) and the graph, and wire the prompted baselines to them."""
+    """Load the model (once per process) and the graph, and wire the router, planner and QA to them."""
     llm = get_backend(settings.llm)
     graph = load_shipped_graph(settings.planner.graph)
     return Services(
         settings=settings, llm=llm, graph=graph, router=build_router(settings, llm),
-        planner=PromptedPlanner(llm, graph, max_subtasks=settings.planner.max_subtasks,
-                                subtask_tokens=settings.planner.subtask_tokens,
-                                selection=settings.planner.selection,
-                                detect_live_commands=settings.planner.detect_live_commands),
+        planner=build_planner(settings, llm, graph),
         qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens),
     )

@@ -64,10 +64,18 @@ class RouterSettings(BaseModel):
 
 
 class PlannerSettings(BaseModel):
-    """The prompted LLM+LLM baseline planner (the trained LLMEG planner arrives later)."""
+    """Which planner serves /plan: the trained LLMEG planner (default) or the prompted LLM+LLM baseline."""
 
     graph: str = "ultrasound"
-    #: How the baseline maps a subtask to an API: "channel" scores the subtask given each API's
+    method: Literal["llmeg", "prompted"] = "llmeg"
+    #: None means the checkpoint shipped in server/planner/llmeg/weights/.
+    checkpoint: Path | None = None
+    #: How LLMEG orders the selected APIs inside the graph: "llm" (the LLM scores each allowed next
+    #: API, with the selector's subtask alignment), "aligned" (alignment only, no LLM call) or "dfs"
+    #: (the paper's "w/o subgraph" variant).
+    order: Literal["llm", "aligned", "dfs"] = "llm"
+    beam_width: int = Field(default=3, ge=1, le=16)
+    #: How the prompted baseline maps a subtask to an API: "channel" scores the subtask given each API's
     #: description (89 % of probe subtasks right), "direct" scores API names (the paper's form, 29 %).
     selection: Literal["channel", "direct"] = "channel"
     #: Plan "stop" / "that hurts" as their single live-control API instead of decomposing them.

@@ -23,7 +23,7 @@ from shared.api_graph import ApiGraph
 SHIPPED = Path(__file__).resolve().parents[1] / "planner" / "llmeg" / "weights" / "ultrasound_llmeg.pt"
 
 
-def test_accuracy(checkpoint: PlannerCheckpoint, graph: ApiGraph, samples: list[PlanSample], features,
+def selection_accuracy(checkpoint: PlannerCheckpoint, graph: ApiGraph, samples: list[PlanSample], features,
                   model: LLMEG | None = None) -> float:
     """Selection accuracy (exact tool set) on ``samples`` at the checkpoint's threshold."""
     if not samples:
@@ -46,9 +46,9 @@ def train_planner(graph: ApiGraph, dataset: PlanDataset, *, out: Path, cfg: Trai
     untrained = LLMEG(checkpoint.config).eval()
     checkpoint.metrics.update({
         "dataset": dataset.name, "graph_id": graph.graph_id, "n_test": len(test),
-        "test_accuracy": test_accuracy(checkpoint, graph, test, features),
-        "untrained_test_accuracy": test_accuracy(replace(checkpoint, threshold=0.5), graph, test, features, untrained),
-        "groups": {g: test_accuracy(checkpoint, graph, [s for s in test if s.group == g], features)
+        "test_accuracy": selection_accuracy(checkpoint, graph, test, features),
+        "untrained_test_accuracy": selection_accuracy(replace(checkpoint, threshold=0.5), graph, test, features, untrained),
+        "groups": {g: selection_accuracy(checkpoint, graph, [s for s in test if s.group == g], features)
                    for g in sorted({s.group for s in test})},
     })
     checkpoint.save(out)

@@ -23,7 +23,7 @@ from typing import Literal
 
 import torch
 from torch import nn
-from torch_geometric.nn import DirGNNConv, GCNConv
+from torch_geometric.nn import DirGNNConv, GCNConv, SAGEConv
 from torch_geometric.utils import to_undirected
 
 Interaction = Literal["concat", "concat+product"]
@@ -62,7 +62,13 @@ class GraphEncoder(nn.Module):
         super().__init__()
 
         def conv(i: int, o: int) -> nn.Module:
-            return DirGNNConv(GCNConv(i, o), alpha=0.5, root_weight=True) if cfg.directed else GCNConv(i, o)
+            if not cfg.directed:
+                return GCNConv(i, o)
+            # Mean aggregation (D^-1 A) per direction: symmetric GCN normalisation without self-loops, as
+            # DirGNNConv runs its inner convs, gives an edge from a vertex without in-edges weight 0.
+            layer = DirGNNConv(SAGEConv(i, o, aggr="mean"), alpha=0.5, root_weight=True)
+            layer.conv_out.reset_parameters()  # DirGNNConv copies one conv twice: start the directions apart
+            return layer
 
         self.conv1 = conv(cfg.vertex_dim, cfg.graph_hidden)
         self.conv2 = conv(cfg.graph_hidden, cfg.graph_dim)

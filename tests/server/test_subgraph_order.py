@@ -1,0 +1,78 @@
+"""The subgraph generator never leaves the graph, whatever the scorer says (property tests)."""
+
+from __future__ import annotations
+
+import random
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from server.planner.llmeg.order import dfs_order, generate_subgraph
+from shared.api_graph import ApiEdge, ApiGraph, ApiSpec
+
+
+@st.composite
+def graphs_and_selections(draw: st.DrawFn) -> tuple[ApiGraph, list[str], int]:
+    n = draw(st.integers(min_value=1, max_value=9))
+    names = [f"api_{i}" for i in range(n)]
+    pairs = draw(st.sets(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=n * 3))
+    edges = [ApiEdge(source=names[a], target=names[b]) for a, b in sorted(pairs) if a != b]
+    graph = ApiGraph(graph_id="random", apis=[ApiSpec(name=x, description=x) for x in names], edges=edges)
+    selected = draw(st.lists(st.sampled_from(names), min_size=1, max_size=n, unique=True))
+    return graph, selected, draw(st.integers(0, 2**16))
+
+
+def random_scorer(seed: int):  # noqa: ANN201
+    rng = random.Random(seed)
+    return lambda path, candidates: [rng.uniform(-10, 10) for _ in candidates]
+
+
+def _check(graph: ApiGraph, selected: list[str], nodes: tuple[str, ...], links: tuple[tuple[str, str], ...]) -> None:
+    edges = {(e.source, e.target) for e in graph.edges}
+    assert set(nodes) <= set(selected)
+    assert len(nodes) == len(set(nodes))
+    assert all(link in edges for link in links), "a link outside the graph"
+    assert all(a in nodes and b in nodes for a, b in links)
+
+
+@settings(max_examples=300, deadline=None)
+@given(graphs_and_selections(), st.booleans(), st.integers(1, 4))
+def test_generated_plans_only_use_graph_edges(case: tuple[ApiGraph, list[str], int], restart: bool,
+                                              beam: int) -> None:
+    graph, selected, seed = case
+    out = generate_subgraph(selected, graph, random_scorer(seed), beam_width=beam, restart=restart)
+    _check(graph, selected, out.nodes, out.links)
+    assert set(out.nodes) | set(out.dropped) == set(selected)
+    if restart:
+        assert not out.dropped, "with restarts every selected vertex is placed"
+    else:
+        # one connected chain: every consecutive pair is linked
+        assert list(out.links) == list(zip(out.nodes, out.nodes[1:]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(graphs_and_selections())
+def test_dfs_variant_only_uses_graph_edges(case: tuple[ApiGraph, list[str], int]) -> None:
+    graph, selected, seed = case
+    rng = random.Random(seed)
+    out = dfs_order(selected, graph, {v: rng.random() for v in selected})
+    _check(graph, selected, out.nodes, out.links)
+    assert sorted(out.nodes) == sorted(selected)
+
+
+def test_scorer_decides_among_allowed_candidates_only() -> None:
+    graph = ApiGraph(graph_id="g", apis=[ApiSpec(name=n, description=n) for n in ("a", "b", "c")],
+                     edges=[ApiEdge(source="a", target="b"), ApiEdge(source="b", target="c"),
+                            ApiEdge(source="a", target="c")])
+    seen: list[list[str]] = []
+
+    def scorer(path, candidates):  # noqa: ANN001, ANN202
+        seen.append(list(candidates))
+        return [1.0 if c == "c" else 0.0 for c in candidates]
+
+    out = generate_subgraph(["a", "b", "c"], graph, scorer, beam_width=3)
+    # The scorer prefers "c" everywhere, but a chain that places every API wins over a better-scored
+    # shorter one: only a->b->c covers all three.
+    assert out.nodes == ("a", "b", "c")
+    assert out.links == (("a", "b"), ("b", "c"))
+    assert all(set(c) <= {"a", "b", "c"} for c in seen)
