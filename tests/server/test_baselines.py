@@ -64,7 +64,10 @@ def test_router_separates_a_plain_question_from_a_scan_command(zero_shot) -> Non
 
 @pytest.mark.model
 def test_planner_only_emits_apis_and_arguments_of_the_graph(services: Services) -> None:
-    out = services.planner.plan("Scan the patient's liver and send the report to hepatology.")
+    from server.planner.prompted import PromptedPlanner
+
+    planner = PromptedPlanner(services.llm, services.graph, max_subtasks=10, subtask_tokens=120)
+    out = planner.plan("Scan the patient's liver and send the report to hepatology.")
     plan = out.plan
     assert out.raw_subtasks.startswith("Step 1.")
     assert plan.subtasks and plan.steps

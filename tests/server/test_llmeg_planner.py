@@ -1,0 +1,81 @@
+"""The LLMEG planner behind /plan on the real embedded model: valid plans by default, and replanning."""
+
+from __future__ import annotations
+
+import pytest
+
+from server.planner.llmeg.planner import LLMEGPlanner, ReplanError
+from server.services import Services, build_planner
+from server.settings import Settings
+from shared.api_graph import ApiCall
+from shared.plan import Plan, chain_edges, validate_plan
+
+pytestmark = pytest.mark.model
+
+SCAN = "Please check the patient's thyroid and send the report to endocrinology."
+
+
+@pytest.fixture(scope="module")
+def planner(services: Services) -> LLMEGPlanner:
+    assert isinstance(services.planner, LLMEGPlanner), "LLMEG must be the default planner"
+    return services.planner
+
+
+def _plan(graph, apis: list[tuple[str, dict]]) -> Plan:  # noqa: ANN001
+    steps = [ApiCall(api=a, args=args) for a, args in apis]
+    return Plan(request=SCAN, graph_id=graph.graph_id, subtasks=[f"step {i}" for i in range(len(steps))],
+                steps=steps, edges=chain_edges(len(steps)), planner="test")
+
+
+@pytest.fixture
+def thyroid_plan(services: Services) -> Plan:
+    plan = _plan(services.graph, [("change_probe", {"probe": "linear"}), ("detect_organ", {"organ": "thyroid"}),
+                                  ("execute_robot", {}), ("segment_organ", {"organ": "thyroid"}),
+                                  ("publish_report", {"department": "endocrinology"})])
+    assert validate_plan(plan, services.graph) == []
+    return plan
+
+
+def test_default_plan_is_valid_and_inside_the_graph(services: Services, planner: LLMEGPlanner) -> None:
+    result = services.plan(SCAN)
+    assert result.plan.planner == "llmeg:llm"
+    assert result.valid, result.violations
+    apis = [s.api for s in result.plan.steps]
+    assert apis[0] == "change_probe" and "execute_robot" in apis and apis[-1] == "publish_report"
+    assert {"decompose", "embed", "select", "order", "arguments"} <= set(result.timings_ms)
+
+
+def test_prompted_baseline_stays_selectable(services: Services) -> None:
+    from server.planner.prompted import PromptedPlanner
+
+    settings = Settings(planner={"method": "prompted"}, llm=services.settings.llm)
+    assert isinstance(build_planner(settings, services.llm, services.graph), PromptedPlanner)
+
+
+def test_missing_checkpoint_is_a_clear_error(services: Services, tmp_path) -> None:  # noqa: ANN001
+    from server.llm import ModelNotAvailableError
+
+    settings = Settings(planner={"checkpoint": tmp_path / "none.pt"}, llm=services.settings.llm)
+    with pytest.raises(ModelNotAvailableError, match="USPILOT_PLANNER__METHOD=prompted"):
+        build_planner(settings, services.llm, services.graph)
+
+
+def test_interrupted_step_resumes_where_it_stopped(services: Services, planner: LLMEGPlanner,
+                                                   thyroid_plan: Plan) -> None:
+    out = planner.replan(thyroid_plan, 2, "interrupted", "the patient asked to pause")
+    assert [s.api for s in out.plan.steps] == ["execute_robot", "segment_organ", "publish_report"]
+    assert validate_plan(out.plan, services.graph) == []
+
+
+def test_failed_step_goes_back_to_what_the_reason_names(services: Services, planner: LLMEGPlanner,
+                                                        thyroid_plan: Plan) -> None:
+    out = planner.replan(thyroid_plan, 2, "failed", "Wrong probe attached: change the ultrasound probe again.")
+    assert [s.api for s in out.plan.steps][0] == "change_probe"
+    assert validate_plan(out.plan, services.graph) == []
+    retry = planner.replan(thyroid_plan, 3, "failed", "")
+    assert [s.api for s in retry.plan.steps] == ["segment_organ", "publish_report"]
+
+
+def test_replan_rejects_a_step_outside_the_plan(planner: LLMEGPlanner, thyroid_plan: Plan) -> None:
+    with pytest.raises(ReplanError, match="outside"):
+        planner.replan(thyroid_plan, 5, "failed", "x")
