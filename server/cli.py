@@ -292,6 +292,26 @@ def _load_any_graph(name_or_path: str):  # type: ignore[no-untyped-def]
     return load_graph(path) if path.suffix == ".json" or path.is_file() else load_shipped_graph(name_or_path)
 
 
+@bench_app.command("planner-speed")
+def bench_planner_speed(
+    graph: Annotated[Path | None, typer.Option(help="Graph JSON (default: graphs/ultrasound.json).")] = Path(
+        "../shared/data/gnn4taskplan/ultratool/graph_desc.json"),
+    requests: Annotated[int, typer.Option(min=0, help="/plan requests timed end to end (0 = skip).")] = 20,
+    repeats: Annotated[int, typer.Option(min=10)] = 300,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """LLMEG selection latency (GCN + decoder, decoder only) and /plan p50/p95 by stage."""
+    from server.bench.plan_speed import run_planner_speed
+
+    if graph is not None and not graph.is_file():
+        typer.echo(f"uspilot: {graph} not found; timing graphs/ultrasound.json instead", err=True)
+        graph = None
+    report = run_planner_speed(graph, requests, repeats)
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
+
+
 @bench_app.command("plan")
 def bench_plan(
     dataset: Annotated[Path, typer.Option(help="GNN4TaskPlan/TaskBench folder or the Instruction Set JSONL.")] = Path(

@@ -12,14 +12,14 @@ from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.llmeg.checkpoint import CheckpointError, PlannerCheckpoint
 from server.planner.llmeg.features import build_features
 from server.planner.llmeg.planner import LLMEGPlanner
-from server.planner.prompted import PromptedPlanner
+from server.planner.prompted import PlannerOutput, PromptedPlanner
 from server.qa.base_answer import BaseModelQA
 from server.router.hidden_state import SHIPPED, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
 from server.settings import MAX_REQUEST_CHARS, Settings
 from shared.api_graph import ApiGraph
 from shared.graph_io import load_shipped_graph
-from shared.plan import Plan, PlanViolation, validate_plan
+from shared.plan import Plan, PlanViolation, ensure_valid, validate_plan
 from shared.routing import Answer, Intent, RouteResult
 
 
@@ -42,6 +42,10 @@ def check_request_text(text: object) -> str:
         raise RequestTextError(f"'text' has {len(stripped)} characters; the limit is {MAX_REQUEST_CHARS}",
                                too_long=True)
     return stripped
+
+
+class ReplanUnavailableError(RuntimeError):
+    """Replanning needs the LLMEG planner; the prompted baseline has no selector to read reasons with."""
 
 
 @dataclass
@@ -102,6 +106,17 @@ class Services:
         timings["validate"] = (time.perf_counter() - t1) * 1e3
         return PlanResult(route=route, plan=out.plan, violations=violations, raw_subtasks=out.raw_subtasks,
                           timings_ms=timings)
+
+
+    def replan(self, plan: Plan, step_index: int, outcome: str, reason: str) -> tuple[PlannerOutput, list[PlanViolation]]:
+        """The rest of a checked plan after a failed or interrupted step, validated like any plan."""
+        if not isinstance(self.planner, LLMEGPlanner):
+            raise ReplanUnavailableError("replanning needs the LLMEG planner (USPILOT_PLANNER__METHOD=llmeg)")
+        if reason.strip():
+            check_request_text(reason)
+        ensure_valid(plan, self.graph)
+        out = self.planner.replan(plan, step_index, outcome, reason)  # type: ignore[arg-type]
+        return out, validate_plan(out.plan, self.graph)
 
 
 def build_router(settings: Settings, llm: LLMBackend) -> HiddenStateRouter | PromptedRouter:

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
 from server.settings import MAX_REQUEST_CHARS
+from shared.plan import Plan
 
 
 class TextRequest(BaseModel):
@@ -50,6 +51,28 @@ class PlanResponse(BaseModel):
     valid: bool = Field(description="False when the plan breaks the API graph; such a plan is never executed.")
     violations: list[Violation]
     timings_ms: dict[str, float]
+
+
+class ReplanRequest(BaseModel):
+    """A plan that stopped at ``step_index``; ``reason`` is read as a subtask to find where to resume."""
+
+    plan: Plan
+    step_index: int = Field(ge=0, description="The step (0-based) that failed or was interrupted.")
+    outcome: Literal["failed", "interrupted"]
+    reason: str = Field(default="", max_length=MAX_REQUEST_CHARS,
+                        examples=["The patient moved and the probe lost contact."])
+
+
+class ReplanResponse(BaseModel):
+    plan_id: str
+    graph_id: str
+    planner: str
+    subtasks: list[str]
+    steps: list[dict[str, Any]]
+    edges: list[list[int]]
+    valid: bool
+    violations: list[Violation]
+    note: str
 
 
 class HealthResponse(BaseModel):

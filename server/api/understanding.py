@@ -9,13 +9,16 @@ import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, HTTPException, status
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import get_services, valid_text
-from server.api.schemas import AnswerResponse, PlanResponse, RouteResponse, TextRequest
-from server.services import Services
+from server.api.schemas import (AnswerResponse, PlanResponse, ReplanRequest, ReplanResponse, RouteResponse,
+                                TextRequest)
+from server.planner.llmeg.planner import ReplanError
+from server.services import ReplanUnavailableError, Services
+from shared.plan import PlanValidationError
 
 router = APIRouter(tags=["understanding"])
 ServicesDep = Annotated[Services, Depends(get_services)]
@@ -39,6 +42,22 @@ async def plan(body: TextRequest, services: ServicesDep) -> PlanResponse:
     text = valid_text(body.text)
     result = await run_in_threadpool(services.plan, text)
     return PlanResponse(**result.to_json())
+
+
+@router.post("/replan", response_model=ReplanResponse,
+             summary="The rest of a plan after a step failed or was interrupted")
+async def replan(body: ReplanRequest, services: ServicesDep) -> ReplanResponse:
+    try:
+        out = await run_in_threadpool(services.replan, body.plan, body.step_index, body.outcome, body.reason)
+    except ReplanUnavailableError as exc:
+        raise HTTPException(status_code=status.HTTP_409_CONFLICT, detail=str(exc)) from exc
+    except (ReplanError, PlanValidationError) as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from exc
+    plan, violations = out
+    return ReplanResponse(plan_id=plan.plan.plan_id, graph_id=plan.plan.graph_id, planner=plan.plan.planner,
+                          subtasks=plan.plan.subtasks, steps=[s.model_dump() for s in plan.plan.steps],
+                          edges=[list(e) for e in plan.plan.edges], valid=not violations,
+                          violations=[v.model_dump() for v in violations], note=plan.raw_subtasks)
 
 
 @router.post("/answer", response_model=AnswerResponse, summary="Answer a question")

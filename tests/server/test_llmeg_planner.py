@@ -79,3 +79,19 @@ def test_failed_step_goes_back_to_what_the_reason_names(services: Services, plan
 def test_replan_rejects_a_step_outside_the_plan(planner: LLMEGPlanner, thyroid_plan: Plan) -> None:
     with pytest.raises(ReplanError, match="outside"):
         planner.replan(thyroid_plan, 5, "failed", "x")
+
+
+def test_replan_endpoint(client, thyroid_plan: Plan) -> None:  # noqa: ANN001
+    body = {"plan": thyroid_plan.model_dump(mode="json"), "step_index": 1, "outcome": "interrupted"}
+    ok = client.post("/replan", json=body)
+    assert ok.status_code == 200, ok.text
+    assert [s["api"] for s in ok.json()["steps"]] == ["detect_organ", "execute_robot", "segment_organ",
+                                                      "publish_report"]
+    assert ok.json()["valid"] is True
+    bad_step = client.post("/replan", json={**body, "step_index": 9})
+    assert bad_step.status_code == 422 and "outside" in bad_step.json()["detail"]
+    broken = thyroid_plan.model_dump(mode="json")
+    broken["steps"][0]["api"] = "teleport"
+    bad_plan = client.post("/replan", json={**body, "plan": broken})
+    assert bad_plan.status_code == 422
+    assert client.post("/replan", json={**body, "outcome": "exploded"}).status_code == 422
