@@ -14,8 +14,7 @@ from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import get_services, valid_text
-from server.api.schemas import (AnswerResponse, PlanResponse, ReplanRequest, ReplanResponse, RouteResponse,
-                                TextRequest)
+from server.api.schemas import AnswerResponse, PlanResponse, ReplanRequest, ReplanResponse, RouteResponse, TextRequest
 from server.planner.llmeg.planner import ReplanError
 from server.services import ReplanUnavailableError, Services
 from shared.plan import PlanValidationError

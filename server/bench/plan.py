@@ -18,8 +18,15 @@ from typing import Any, Literal
 
 from tqdm.auto import tqdm
 
-from server.bench.plan_methods import (GNN4TaskPlanRetriever, LLMDirect, LLMEGMethod, LLMEGVariant, LLMLLM, Method,
-                                       StringMatch)
+from server.bench.plan_methods import (
+    LLMLLM,
+    GNN4TaskPlanRetriever,
+    LLMDirect,
+    LLMEGMethod,
+    LLMEGVariant,
+    Method,
+    StringMatch,
+)
 from server.llm.base import LLMBackend
 from server.planner.llmeg.features import build_features
 from server.planner.llmeg.training import TrainConfig
@@ -97,11 +104,27 @@ def _make_methods(names: Sequence[str], features, masked: bool, cfg: TrainConfig
     return out
 
 
+def stratified(dataset: PlanDataset, ids: Sequence[str], limit: int | None) -> list[str]:
+    """The first ``limit`` ids taken round-robin over the samples' groups, so a shortened run still
+    covers seen and unseen organs, symptoms and single commands alike."""
+    if not limit or limit >= len(ids):
+        return list(ids)
+    by_group: dict[str, list[str]] = {}
+    for i in ids:
+        by_group.setdefault(dataset.samples[i].group, []).append(i)
+    queues = [list(reversed(v)) for _, v in sorted(by_group.items())]
+    out: list[str] = []
+    while len(out) < limit:
+        for queue in queues:
+            if queue and len(out) < limit:
+                out.append(queue.pop())
+    return out
+
+
 def _folds(dataset: PlanDataset, limit: int | None) -> list[tuple[list[str], list[str], list[str]]]:
     """(train, val, test) id lists: the fixed split, or cross-validation where the dataset has folds."""
     if dataset.train_ids:
-        test = dataset.test_ids[:limit] if limit else dataset.test_ids
-        return [(dataset.train_ids, dataset.val_ids, test)]
+        return [(dataset.train_ids, dataset.val_ids, stratified(dataset, dataset.test_ids, limit))]
     if not dataset.folds:
         raise BenchError(f"dataset {dataset.name} has neither a training pool nor cross-validation folds")
     out = []
@@ -117,7 +140,7 @@ def _folds(dataset: PlanDataset, limit: int | None) -> list[tuple[list[str], lis
 
 
 def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", methods: Sequence[str] | None = None,
-                   limit: int | None = None, cfg: TrainConfig = TrainConfig(), transfer_from: Path | None = None,
+                   limit: int | None = None, cfg: TrainConfig | None = None, transfer_from: Path | None = None,
                    llm_factory: Callable[[], LLMBackend] | None = None, cache_dir: Path | None = None,
                    features_source: str = "minilm", progress: bool = True) -> dict[str, Any]:
     names = list(methods or ALL_METHODS)
@@ -125,6 +148,7 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
     if unknown:
         raise BenchError(f"unknown methods {unknown}; choose from {', '.join(ALL_METHODS)}")
     dataset = load_plan_dataset(dataset_path)
+    cfg = cfg or TrainConfig()
     masked = steps != "oracle"
     cfg = replace(cfg, masked_steps=masked)
     needs_llm = steps == "llm" or any(n in LLM_METHODS for n in names) or features_source != "minilm"

@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from itertools import pairwise
 from typing import Protocol
 
 import torch
@@ -17,7 +18,7 @@ from torch.nn import functional as F
 from torch_geometric.nn import GCNConv
 
 from server.llm.base import LLMBackend
-from server.planner.llmeg.features import CachedFeatures, vertex_text
+from server.planner.llmeg.features import CachedFeatures
 from server.planner.llmeg.model import graph_edge_index
 from server.planner.llmeg.order import alignment_scorer, combined_scorer, dfs_order, generate_subgraph
 from server.planner.llmeg.planner import llm_order_scorer
@@ -25,7 +26,7 @@ from server.planner.llmeg.selector import GraphSelector
 from server.planner.llmeg.training import TrainConfig, seed_everything, train_llmeg
 from server.planner.metrics import PredictedPlan
 from server.planner.samples import PlanSample
-from server.planner.selection import make_chooser, spoken
+from server.planner.selection import make_chooser
 from shared.api_graph import ApiGraph
 
 
@@ -39,7 +40,7 @@ class Method(Protocol):
 
 def chained(nodes: Sequence[str]) -> PredictedPlan:
     """Tools in subtask order, each linked to the next (what a planner without the graph claims)."""
-    return PredictedPlan(nodes=tuple(nodes), links=tuple(zip(nodes, nodes[1:])))
+    return PredictedPlan(nodes=tuple(nodes), links=tuple(pairwise(nodes)))
 
 
 class StringMatch:

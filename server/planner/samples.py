@@ -16,6 +16,7 @@ import random
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -137,7 +138,7 @@ def split_validation(ids: Sequence[str], seed: int = 0, fraction: float = VAL_FR
     """(train, val) from a training pool, by a seeded shuffle, so every run holds out the same samples."""
     pool = sorted(ids)
     random.Random(seed).shuffle(pool)
-    n_val = max(1, int(round(len(pool) * fraction))) if len(pool) > 1 else 0
+    n_val = max(1, round(len(pool) * fraction)) if len(pool) > 1 else 0
     return sorted(pool[n_val:]), sorted(pool[:n_val])
 
 
@@ -195,7 +196,7 @@ def load_instruction_set(path: str | Path, graph: ApiGraph) -> PlanDataset:
             raise DatasetFormatError(f"{path}: row {row.get('id')!r} lacks a field: {exc!r}") from None
         sample = PlanSample(id=str(row["id"]), request=request, steps=steps,
                             steps_masked=tuple(mask_tool_names(s, graph.names()) for s in steps), nodes=nodes,
-                            links=tuple(zip(nodes, nodes[1:])), group=instruction_group(row),
+                            links=tuple(pairwise(nodes)), group=instruction_group(row),
                             args=tuple(dict(c.get("args") or {}) for c in calls))
         samples[sample.id] = sample
         splits.setdefault(str(row.get("split", "train")), []).append(sample.id)

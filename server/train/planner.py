@@ -33,12 +33,13 @@ def selection_accuracy(checkpoint: PlannerCheckpoint, graph: ApiGraph, samples: 
     return round(set_accuracy(data, selector.probs_from_inputs(data.steps), checkpoint.threshold), 4)
 
 
-def train_planner(graph: ApiGraph, dataset: PlanDataset, *, out: Path, cfg: TrainConfig = TrainConfig(),
+def train_planner(graph: ApiGraph, dataset: PlanDataset, *, out: Path, cfg: TrainConfig | None = None,
                   features_source: FeatureSource = "minilm", llm=None, cache_dir: Path | None = None,
                   progress: bool = True) -> PlannerCheckpoint:
     missing = sorted({n for s in dataset.samples.values() for n in s.nodes if not graph.has_api(n)})
     if missing:
         raise ValueError(f"the dataset uses APIs that graph {graph.graph_id!r} lacks: {missing[:10]}")
+    cfg = cfg or TrainConfig()
     features = build_features(features_source, llm, cache_dir)
     train, val, test = dataset.take(dataset.train_ids), dataset.take(dataset.val_ids), dataset.take(dataset.test_ids)
     checkpoint = train_llmeg(graph, train, val, features, features_source, cfg, progress=progress)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import random
+from itertools import pairwise
 from pathlib import Path
 
 TOOLS = {
@@ -56,7 +57,7 @@ def write_taskbench_folder(folder: Path, n: int = 60, seed: int = 0) -> Path:
                      "user_request": "Please " + ", then ".join(PURPOSE[t] for t in chain) + ".",
                      "task_steps": steps,
                      "task_nodes": [{"task": t, "arguments": ["example"]} for t in chain],
-                     "task_links": [{"source": a, "target": b} for a, b in zip(chain, chain[1:])]})
+                     "task_links": [{"source": a, "target": b} for a, b in pairwise(chain)]})
         if i % 4 == 0:
             ids[kind].append(f"tb-{i}")
     (folder / "data.json").write_text("\n".join(json.dumps(r) for r in rows) + "\n")

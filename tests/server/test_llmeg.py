@@ -23,23 +23,23 @@ from tests.conftest import REPO_ROOT
 
 
 @pytest.fixture(scope="module")
-def features(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+def features(tmp_path_factory: pytest.TempPathFactory):
     return build_features("minilm", None, tmp_path_factory.mktemp("features"))
 
 
 @pytest.fixture(scope="module")
-def dataset(ultrasound_graph: ApiGraph):  # noqa: ANN201
+def dataset(ultrasound_graph: ApiGraph):
     return load_instruction_set(REPO_ROOT / "data" / "instructions" / "instruction_set.jsonl", ultrasound_graph)
 
 
 @pytest.fixture(scope="module")
-def trained(dataset, features) -> PlannerCheckpoint:  # noqa: ANN001
+def trained(dataset, features) -> PlannerCheckpoint:
     train = dataset.take(dataset.train_ids[:400])
     val = dataset.take(dataset.val_ids[:100])
     return train_llmeg(dataset.graph, train, val, features, "minilm", TrainConfig(epochs=6, patience=6), progress=False)
 
 
-def test_trained_model_beats_untrained_on_held_out_slice(dataset, features, trained) -> None:  # noqa: ANN001
+def test_trained_model_beats_untrained_on_held_out_slice(dataset, features, trained) -> None:
     held_out = dataset.take(dataset.test_ids[:200])
     seed_everything(0)
     untrained = LLMEG(trained.config).eval()
@@ -49,7 +49,7 @@ def test_trained_model_beats_untrained_on_held_out_slice(dataset, features, trai
     assert after > before + 0.4, (before, after)
 
 
-def test_checkpoint_round_trip_gives_identical_probabilities(tmp_path: Path, dataset, features, trained) -> None:  # noqa: ANN001
+def test_checkpoint_round_trip_gives_identical_probabilities(tmp_path: Path, dataset, features, trained) -> None:
     path = tmp_path / "p.pt"
     trained.save(path)
     loaded = PlannerCheckpoint.load(path)
@@ -61,7 +61,7 @@ def test_checkpoint_round_trip_gives_identical_probabilities(tmp_path: Path, dat
     assert torch.equal(a, b)
 
 
-def test_checkpoint_refuses_another_graph(trained) -> None:  # noqa: ANN001
+def test_checkpoint_refuses_another_graph(trained) -> None:
     other = ApiGraph(graph_id="other", apis=[ApiSpec(name="a", description="a")], edges=[])
     with pytest.raises(CheckpointError, match="retrain"):
         trained.check_graph(other)
@@ -129,7 +129,7 @@ def test_directed_encoder_tells_direction_apart() -> None:
     assert not torch.allclose(forward, backward)
 
 
-def test_set_accuracy_counts_exact_sets(dataset, features) -> None:  # noqa: ANN001
+def test_set_accuracy_counts_exact_sets(dataset, features) -> None:
     samples = dataset.take(dataset.test_ids[:3])
     data = encode_samples(features, dataset.graph, samples, True)
     index = {n: i for i, n in enumerate(dataset.graph.names())}
@@ -140,7 +140,7 @@ def test_set_accuracy_counts_exact_sets(dataset, features) -> None:  # noqa: ANN
     assert set_accuracy(data, torch.roll(perfect, 1, dims=1), 0.5) == 0.0
 
 
-def test_training_rejects_an_empty_split(dataset, features) -> None:  # noqa: ANN001
+def test_training_rejects_an_empty_split(dataset, features) -> None:
     with pytest.raises(ValueError, match="no training samples"):
         train_llmeg(dataset.graph, [], [], features, "minilm", TrainConfig(epochs=1), progress=False)
 

@@ -21,7 +21,7 @@ def planner(services: Services) -> LLMEGPlanner:
     return services.planner
 
 
-def _plan(graph, apis: list[tuple[str, dict]]) -> Plan:  # noqa: ANN001
+def _plan(graph, apis: list[tuple[str, dict]]) -> Plan:
     steps = [ApiCall(api=a, args=args) for a, args in apis]
     return Plan(request=SCAN, graph_id=graph.graph_id, subtasks=[f"step {i}" for i in range(len(steps))],
                 steps=steps, edges=chain_edges(len(steps)), planner="test")
@@ -52,7 +52,7 @@ def test_prompted_baseline_stays_selectable(services: Services) -> None:
     assert isinstance(build_planner(settings, services.llm, services.graph), PromptedPlanner)
 
 
-def test_missing_checkpoint_is_a_clear_error(services: Services, tmp_path) -> None:  # noqa: ANN001
+def test_missing_checkpoint_is_a_clear_error(services: Services, tmp_path) -> None:
     from server.llm import ModelNotAvailableError
 
     settings = Settings(planner={"checkpoint": tmp_path / "none.pt"}, llm=services.settings.llm)
@@ -70,7 +70,7 @@ def test_interrupted_step_resumes_where_it_stopped(services: Services, planner: 
 def test_failed_step_goes_back_to_what_the_reason_names(services: Services, planner: LLMEGPlanner,
                                                         thyroid_plan: Plan) -> None:
     out = planner.replan(thyroid_plan, 2, "failed", "Wrong probe attached: change the ultrasound probe again.")
-    assert [s.api for s in out.plan.steps][0] == "change_probe"
+    assert out.plan.steps[0].api == "change_probe"
     assert validate_plan(out.plan, services.graph) == []
     retry = planner.replan(thyroid_plan, 3, "failed", "")
     assert [s.api for s in retry.plan.steps] == ["segment_organ", "publish_report"]
@@ -81,7 +81,7 @@ def test_replan_rejects_a_step_outside_the_plan(planner: LLMEGPlanner, thyroid_p
         planner.replan(thyroid_plan, 5, "failed", "x")
 
 
-def test_replan_endpoint(client, thyroid_plan: Plan) -> None:  # noqa: ANN001
+def test_replan_endpoint(client, thyroid_plan: Plan) -> None:
     body = {"plan": thyroid_plan.model_dump(mode="json"), "step_index": 1, "outcome": "interrupted"}
     ok = client.post("/replan", json=body)
     assert ok.status_code == 200, ok.text

@@ -7,8 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from server.planner.samples import (DatasetFormatError, load_instruction_set, load_plan_dataset, mask_tool_names,
-                                    strip_numbering)
+from server.planner.samples import (
+    DatasetFormatError,
+    load_instruction_set,
+    load_plan_dataset,
+    mask_tool_names,
+    strip_numbering,
+)
 from tests.conftest import REPO_ROOT
 from tests.server.taskbench_fixture import write_taskbench_folder
 
@@ -63,7 +68,7 @@ def test_broken_jsonl_names_the_line(tmp_path: Path) -> None:
         load_plan_dataset(folder)
 
 
-def test_instruction_set_groups_seen_and_unseen(ultrasound_graph) -> None:  # noqa: ANN001
+def test_instruction_set_groups_seen_and_unseen(ultrasound_graph) -> None:
     ds = load_instruction_set(REPO_ROOT / "data" / "instructions" / "instruction_set.jsonl", ultrasound_graph)
     groups = {ds.samples[i].group for i in ds.test_ids}
     assert groups == {"seen/direct", "seen/symptom", "unseen/direct", "unseen/symptom", "single"}

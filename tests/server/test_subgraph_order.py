@@ -22,7 +22,7 @@ def graphs_and_selections(draw: st.DrawFn) -> tuple[ApiGraph, list[str], int]:
     return graph, selected, draw(st.integers(0, 2**16))
 
 
-def random_scorer(seed: int):  # noqa: ANN201
+def random_scorer(seed: int):
     rng = random.Random(seed)
     return lambda path, candidates: [rng.uniform(-10, 10) for _ in candidates]
 
@@ -66,7 +66,7 @@ def test_scorer_decides_among_allowed_candidates_only() -> None:
                             ApiEdge(source="a", target="c")])
     seen: list[list[str]] = []
 
-    def scorer(path, candidates):  # noqa: ANN001, ANN202
+    def scorer(path, candidates):
         seen.append(list(candidates))
         return [1.0 if c == "c" else 0.0 for c in candidates]
 

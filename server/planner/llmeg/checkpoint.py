@@ -71,7 +71,7 @@ class PlannerCheckpoint:
             raw = torch.load(path, map_location="cpu", weights_only=True)
         except FileNotFoundError:
             raise CheckpointError(f"planner checkpoint {path} does not exist") from None
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any unreadable file gets the same clear error
             raise CheckpointError(f"planner checkpoint {path} cannot be read: {exc}") from None
         if not isinstance(raw, dict) or raw.get("format") != FORMAT or raw.get("version") != FORMAT_VERSION:
             raise CheckpointError(f"{path} is not a {FORMAT} v{FORMAT_VERSION} checkpoint")

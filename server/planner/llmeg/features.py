@@ -104,7 +104,7 @@ class CachedFeatures:
             return {}
         try:
             stored = torch.load(self._path, weights_only=True)
-        except Exception:  # a corrupt cache is rebuilt, never trusted
+        except Exception:  # noqa: BLE001 - a corrupt cache is rebuilt, never trusted
             return {}
         if stored.get("name") != self.name:
             return {}

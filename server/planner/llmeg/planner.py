@@ -20,8 +20,14 @@ from server.planner.arguments import fill_args
 from server.planner.live_commands import LiveCommandDetector
 from server.planner.llmeg.checkpoint import PlannerCheckpoint
 from server.planner.llmeg.features import CachedFeatures
-from server.planner.llmeg.order import (CandidateScorer, OrderedPlan, alignment_scorer, combined_scorer, dfs_order,
-                                        generate_subgraph)
+from server.planner.llmeg.order import (
+    CandidateScorer,
+    OrderedPlan,
+    alignment_scorer,
+    combined_scorer,
+    dfs_order,
+    generate_subgraph,
+)
 from server.planner.llmeg.selector import GraphSelector, Selection
 from server.planner.prompted import PlannerOutput
 from server.planner.selection import make_chooser, spoken

@@ -139,11 +139,12 @@ def predict_step_probs(model: LLMEG, x: torch.Tensor, edge_index: torch.Tensor, 
 
 
 def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[PlanSample], features: CachedFeatures,
-                feature_source: str, cfg: TrainConfig = TrainConfig(), progress: bool = True,
+                feature_source: str, cfg: TrainConfig | None = None, progress: bool = True,
                 on_epoch: Callable[[int, dict], None] | None = None) -> PlannerCheckpoint:
     """Train on ``train``, keep the epoch best on ``val`` and calibrate the threshold there."""
     if not train:
         raise ValueError("no training samples")
+    cfg = cfg or TrainConfig()
     seed_everything(cfg.seed)
     names = graph.names()
     index = {n: i for i, n in enumerate(names)}
