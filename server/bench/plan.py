@@ -4,7 +4,9 @@ Output is one JSON object: ``{"dataset", "steps", "n_test", "methods": {NAME: {n
 accuracy, node_hallucination, link_hallucination, ms_per_sample}}}`` plus, where they apply, the
 graph's ceiling (the share of test samples whose true links are all graph edges: no planner confined
 to the graph can reproduce the others' links), per-group figures (seen/unseen organs) and the run's
-settings. ``ms_per_sample`` is prediction time only; training is reported separately.
+settings. ``ms_per_sample`` is prediction time only (subtask embeddings, shared by the methods that use
+them, are computed once before timing; the LLM's decomposition in ``--steps llm`` is not included
+either); training time is ``fit_s``.
 """
 
 from __future__ import annotations
@@ -176,6 +178,9 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
     for train_ids, val_ids, test_ids in folds:
         train, val, test = dataset.take(train_ids), dataset.take(val_ids), dataset.take(test_ids)
         subtasks = [subtasks_of(s) for s in tqdm(test, desc="subtasks", disable=not progress or decomposer is None)]
+        # Embed every subtask and request once, before any method is timed: the embeddings are shared,
+        # and whichever method ran first would otherwise pay for all of them.
+        features.encode(sorted({t for s, sub in zip(test, subtasks) for t in (*sub, s.request)}))
         test_samples.extend(test)
         for method in _make_methods(names, features, masked, cfg, llm, progress):
             t0 = time.perf_counter()
