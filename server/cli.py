@@ -323,6 +323,8 @@ def bench_plan(
     lr: Annotated[float, typer.Option(min=0.0)] = 1e-3,
     seed: Annotated[int, typer.Option()] = 0,
     transfer_from: Annotated[Path | None, typer.Option(help="Also test LLMEG trained on this dataset only.")] = None,
+    features: Annotated[str, typer.Option(help="Encoder of vertices and subtasks: minilm, llm or llm+minilm.")
+                        ] = "minilm",
     as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object.")] = False,
     out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
 ) -> None:
@@ -335,6 +337,8 @@ def bench_plan(
 
     if steps not in ("oracle", "oracle_masked", "llm"):
         _fail("--steps must be oracle, oracle_masked or llm")
+    if features not in ("minilm", "llm", "llm+minilm"):
+        _fail("--features must be minilm, llm or llm+minilm")
     if not dataset.exists():
         _fail(f"{dataset} not found (the benchmark datasets live in ../shared/data/gnn4taskplan)")
     settings = get_settings()
@@ -342,7 +346,7 @@ def bench_plan(
         report = run_plan_bench(dataset, steps=steps, methods=methods.split(",") if methods else None,  # type: ignore[arg-type]
                                 limit=limit, cfg=TrainConfig(epochs=epochs, lr=lr, seed=seed),
                                 transfer_from=transfer_from, llm_factory=lambda: get_backend(settings.llm),
-                                cache_dir=settings.llm.cache_dir, progress=not as_json)
+                                cache_dir=settings.llm.cache_dir, features_source=features, progress=not as_json)
     except (BenchError, DatasetFormatError) as exc:
         _fail(str(exc))
     if out:

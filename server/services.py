@@ -12,7 +12,8 @@ from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.llmeg.checkpoint import CheckpointError, PlannerCheckpoint
 from server.planner.llmeg.features import build_features
 from server.planner.llmeg.planner import LLMEGPlanner
-from server.planner.prompted import PlannerOutput, PromptedPlanner
+from server.planner.output import PlannerOutput
+from server.planner.prompted import PromptedPlanner
 from server.qa.base_answer import BaseModelQA
 from server.router.hidden_state import SHIPPED, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
@@ -63,15 +64,18 @@ class PlanResult:
         return not self.violations
 
     def to_json(self) -> dict:
-        plan = self.plan
         return {
             "intent": self.route.intent.value, "scores": self.route.scores, "route_method": self.route.method,
-            "plan_id": plan.plan_id, "graph_id": plan.graph_id, "planner": plan.planner,
-            "subtasks": plan.subtasks, "steps": [s.model_dump() for s in plan.steps],
-            "edges": [list(e) for e in plan.edges], "valid": self.valid,
-            "violations": [v.model_dump() for v in self.violations],
+            **checked_plan_json(self.plan, self.violations),
             "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()},
         }
+
+
+def checked_plan_json(plan: Plan, violations: list[PlanViolation]) -> dict:
+    """The plan fields every response carries, with the graph check's outcome."""
+    return {"plan_id": plan.plan_id, "graph_id": plan.graph_id, "planner": plan.planner, "subtasks": plan.subtasks,
+            "steps": [s.model_dump() for s in plan.steps], "edges": [list(e) for e in plan.edges],
+            "valid": not violations, "violations": [v.model_dump() for v in violations]}
 
 
 @dataclass

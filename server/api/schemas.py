@@ -38,10 +38,9 @@ class Violation(BaseModel):
     message: str
 
 
-class PlanResponse(BaseModel):
-    intent: str
-    scores: dict[str, float]
-    route_method: str
+class CheckedPlan(BaseModel):
+    """A plan as the robot would receive it, with the outcome of checking it against the graph."""
+
     plan_id: str
     graph_id: str
     planner: str
@@ -50,6 +49,12 @@ class PlanResponse(BaseModel):
     edges: list[list[int]]
     valid: bool = Field(description="False when the plan breaks the API graph; such a plan is never executed.")
     violations: list[Violation]
+
+
+class PlanResponse(CheckedPlan):
+    intent: str
+    scores: dict[str, float]
+    route_method: str
     timings_ms: dict[str, float]
 
 
@@ -63,16 +68,8 @@ class ReplanRequest(BaseModel):
                         examples=["The patient moved and the probe lost contact."])
 
 
-class ReplanResponse(BaseModel):
-    plan_id: str
-    graph_id: str
-    planner: str
-    subtasks: list[str]
-    steps: list[dict[str, Any]]
-    edges: list[list[int]]
-    valid: bool
-    violations: list[Violation]
-    note: str
+class ReplanResponse(CheckedPlan):
+    note: str = Field(description="Where the plan resumes and why.")
 
 
 class HealthResponse(BaseModel):

@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from server.api.deps import get_services, valid_text
 from server.api.schemas import AnswerResponse, PlanResponse, ReplanRequest, ReplanResponse, RouteResponse, TextRequest
 from server.planner.llmeg.planner import ReplanError
-from server.services import ReplanUnavailableError, Services
+from server.services import ReplanUnavailableError, Services, checked_plan_json
 from shared.plan import PlanValidationError
 
 router = APIRouter(tags=["understanding"])
@@ -52,11 +52,8 @@ async def replan(body: ReplanRequest, services: ServicesDep) -> ReplanResponse:
         raise HTTPException(status_code=status.HTTP_409_CONFLICT, detail=str(exc)) from exc
     except (ReplanError, PlanValidationError) as exc:
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from exc
-    plan, violations = out
-    return ReplanResponse(plan_id=plan.plan.plan_id, graph_id=plan.plan.graph_id, planner=plan.plan.planner,
-                          subtasks=plan.plan.subtasks, steps=[s.model_dump() for s in plan.plan.steps],
-                          edges=[list(e) for e in plan.plan.edges], valid=not violations,
-                          violations=[v.model_dump() for v in violations], note=plan.raw_subtasks)
+    replanned, violations = out
+    return ReplanResponse(**checked_plan_json(replanned.plan, violations), note=replanned.raw_subtasks)
 
 
 @router.post("/answer", response_model=AnswerResponse, summary="Answer a question")

@@ -12,25 +12,18 @@ invalid one. The trained LLMEG planner replaces this as the default later; this 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 from server.llm.base import LLMBackend
 from server.planner.arguments import fill_args
 from server.planner.live_commands import LiveCommandDetector
+from server.planner.output import PlannerOutput, live_control_output
 from server.planner.selection import Selection, make_chooser
 from server.planner.subtasks import decompose
 from shared.api_graph import ApiCall, ApiGraph
 from shared.plan import Plan, chain_edges
 
 METHOD = "llm+llm-prompted"
-
-
-@dataclass
-class PlannerOutput:
-    plan: Plan
-    raw_subtasks: str
-    timings_ms: dict[str, float] = field(default_factory=dict)
 
 
 class PromptedPlanner:
@@ -53,12 +46,7 @@ class PromptedPlanner:
     def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
         t0 = time.perf_counter()
         if self.live is not None and (api := self.live.detect(request)) is not None:
-            spec = self.graph.spec(api)
-            subtask = spec.description
-            plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=[subtask],
-                        steps=[ApiCall(api=api, args=self.graph.defaults(api))], planner=self.method)
-            return PlannerOutput(plan=plan, raw_subtasks=f"Step 1. {subtask} Step 2. Done",
-                                 timings_ms={"live_check": (time.perf_counter() - t0) * 1e3})
+            return live_control_output(self.graph, request, api, self.method, (time.perf_counter() - t0) * 1e3)
         t_live = time.perf_counter()
         subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks,
                                   max_new_tokens=self.subtask_tokens, adapter=adapter)

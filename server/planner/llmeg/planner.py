@@ -29,7 +29,7 @@ from server.planner.llmeg.order import (
     generate_subgraph,
 )
 from server.planner.llmeg.selector import GraphSelector, Selection
-from server.planner.prompted import PlannerOutput
+from server.planner.output import PlannerOutput, live_control_output
 from server.planner.selection import make_chooser, spoken
 from server.planner.subtasks import decompose
 from shared.api_graph import ApiCall, ApiGraph
@@ -104,11 +104,7 @@ class LLMEGPlanner:
     def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
         t0 = time.perf_counter()
         if self.live is not None and (api := self.live.detect(request)) is not None:
-            subtask = self.graph.spec(api).description
-            plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=[subtask],
-                        steps=[ApiCall(api=api, args=self.graph.defaults(api))], planner=self.method)
-            return PlannerOutput(plan=plan, raw_subtasks=f"Step 1. {subtask} Step 2. Done",
-                                 timings_ms={"live_check": (time.perf_counter() - t0) * 1e3})
+            return live_control_output(self.graph, request, api, self.method, (time.perf_counter() - t0) * 1e3)
         t1 = time.perf_counter()
         subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks, max_new_tokens=self.subtask_tokens,
                                   adapter=adapter)
