@@ -30,8 +30,9 @@ from server.bench.plan_methods import (
     StringMatch,
 )
 from server.llm.base import LLMBackend
+from server.planner.llmeg.checkpoint import PlannerCheckpoint
 from server.planner.llmeg.features import build_features
-from server.planner.llmeg.training import TrainConfig
+from server.planner.llmeg.training import TrainConfig, train_llmeg
 from server.planner.metrics import PredictedPlan, exact_chain, score_plans
 from server.planner.samples import PlanDataset, PlanSample, load_plan_dataset, split_validation
 from server.planner.subtasks import decompose, decomposition_prompt, format_steps
@@ -39,11 +40,12 @@ from server.planner.subtasks import decompose, decomposition_prompt, format_step
 StepSource = Literal["oracle", "oracle_masked", "llm"]
 LLM_METHODS = ("llm_direct", "llm_llm", "llmeg")
 ALL_METHODS = ("string_match", "llm_direct", "llm_llm", "gnn4taskplan", "llmeg_dfs", "llmeg", "llmeg_aligned",
-               "llmeg_directed", "llmeg_uncalibrated")
+               "llmeg_joint", "llmeg_directed", "llmeg_uncalibrated")
 VARIANTS = {
     "llmeg": LLMEGVariant("llmeg", order="llm"),
     "llmeg_dfs": LLMEGVariant("llmeg_dfs", order="dfs"),
     "llmeg_aligned": LLMEGVariant("llmeg_aligned", order="aligned"),
+    "llmeg_joint": LLMEGVariant("llmeg_joint", order="joint"),
     "llmeg_directed": LLMEGVariant("llmeg_directed", order="aligned", directed=True),
     "llmeg_uncalibrated": LLMEGVariant("llmeg_uncalibrated", order="aligned", calibrated=False),
 }
@@ -141,6 +143,18 @@ def _folds(dataset: PlanDataset, limit: int | None) -> list[tuple[list[str], lis
     return out
 
 
+TRANSFER_METHODS = ("llmeg_transfer", "llmeg_finetuned")
+
+
+def _source_checkpoint(path: Path, features, cfg: TrainConfig, progress: bool) -> PlannerCheckpoint:  # type: ignore[no-untyped-def]
+    """Weights for the transfer rows: a saved checkpoint (.pt), or trained here on another dataset."""
+    if path.suffix == ".pt":
+        return PlannerCheckpoint.load(path)
+    source = load_plan_dataset(path)
+    return train_llmeg(source.graph, source.take(source.train_ids), source.take(source.val_ids), features,
+                       features.name, cfg, progress=progress)
+
+
 def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", methods: Sequence[str] | None = None,
                    limit: int | None = None, cfg: TrainConfig | None = None, transfer_from: Path | None = None,
                    llm_factory: Callable[[], LLMBackend] | None = None, cache_dir: Path | None = None,
@@ -175,6 +189,13 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
     times: dict[str, float] = {n: 0.0 for n in names}
     fit_s: dict[str, float] = {n: 0.0 for n in names}
     test_samples: list[PlanSample] = []
+    source = None
+    if transfer_from is not None:
+        t0 = time.perf_counter()
+        source = _source_checkpoint(transfer_from, features, cfg, progress)
+        for name in TRANSFER_METHODS:
+            names.append(name)
+            preds[name], times[name], fit_s[name] = [], 0.0, time.perf_counter() - t0
     for train_ids, val_ids, test_ids in folds:
         train, val, test = dataset.take(train_ids), dataset.take(val_ids), dataset.take(test_ids)
         subtasks = [subtasks_of(s) for s in tqdm(test, desc="subtasks", disable=not progress or decomposer is None)]
@@ -182,7 +203,14 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
         # and whichever method ran first would otherwise pay for all of them.
         features.encode(sorted({t for s, sub in zip(test, subtasks) for t in (*sub, s.request)}))
         test_samples.extend(test)
-        for method in _make_methods(names, features, masked, cfg, llm, progress):
+        methods_here = _make_methods([n for n in names if n not in TRANSFER_METHODS], features, masked, cfg, llm,
+                                     progress)
+        if source is not None:
+            transfer = replace(VARIANTS["llmeg_joint"], name="llmeg_transfer")
+            tuned = replace(VARIANTS["llmeg_joint"], name="llmeg_finetuned")
+            methods_here += [LLMEGMethod(transfer, features, cfg, llm, {}, init=source, zero_shot=True),
+                             LLMEGMethod(tuned, features, cfg, llm, {}, init=source)]
+        for method in methods_here:
             t0 = time.perf_counter()
             method.fit(dataset.graph, train, val)
             fit_s[method.name] += time.perf_counter() - t0
@@ -190,21 +218,6 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
             for sample, sub in tqdm(list(zip(test, subtasks)), desc=method.name, disable=not progress, leave=False):
                 preds[method.name].append(method.predict(sample, sub))
             times[method.name] += time.perf_counter() - t1
-    if transfer_from is not None:
-        source = load_plan_dataset(transfer_from)
-        transfer = LLMEGMethod(replace(VARIANTS["llmeg_aligned"], name="llmeg_transfer"), features, cfg, llm, {})
-        t0 = time.perf_counter()
-        transfer.fit(source.graph, source.take(source.train_ids), source.take(source.val_ids))
-        fit_s["llmeg_transfer"] = time.perf_counter() - t0
-        transfer.graph = dataset.graph
-        from server.planner.llmeg.selector import GraphSelector
-
-        transfer.selector = GraphSelector(transfer.checkpoint.build(), dataset.graph, features,
-                                          transfer.checkpoint.threshold)
-        t1 = time.perf_counter()
-        preds["llmeg_transfer"] = [transfer.predict(s, subtasks_of(s)) for s in test_samples]
-        times["llmeg_transfer"] = time.perf_counter() - t1
-        names.append("llmeg_transfer")
     truths = [PredictedPlan(nodes=s.nodes, links=s.links) for s in test_samples]
     n = len(test_samples)
     report: dict[str, Any] = {"dataset": dataset.name, "steps": steps, "n_test": n, "methods": {}}

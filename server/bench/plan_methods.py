@@ -18,9 +18,16 @@ from torch.nn import functional as F
 from torch_geometric.nn import GCNConv
 
 from server.llm.base import LLMBackend
+from server.planner.llmeg.checkpoint import PlannerCheckpoint
 from server.planner.llmeg.features import CachedFeatures
 from server.planner.llmeg.model import graph_edge_index
-from server.planner.llmeg.order import alignment_scorer, combined_scorer, dfs_order, generate_subgraph
+from server.planner.llmeg.order import (
+    alignment_scorer,
+    combined_scorer,
+    decode_along_edges,
+    dfs_order,
+    generate_subgraph,
+)
 from server.planner.llmeg.planner import llm_order_scorer
 from server.planner.llmeg.selector import GraphSelector
 from server.planner.llmeg.training import TrainConfig, seed_everything, train_llmeg
@@ -187,7 +194,7 @@ class LLMEGVariant:
     """One way of running a trained LLMEG model."""
 
     name: str
-    order: str = "llm"  # "llm" (LLM + alignment), "aligned", "dfs"
+    order: str = "llm"  # "llm" (LLM + alignment), "aligned", "dfs", "joint" (choose along edges)
     directed: bool = False
     calibrated: bool = True
 
@@ -196,18 +203,22 @@ class LLMEGMethod:
     """LLMEG trained on the benchmark's split, then run as one of its variants."""
 
     def __init__(self, variant: LLMEGVariant, features: CachedFeatures, cfg: TrainConfig, llm: LLMBackend | None,
-                 shared: dict, progress: bool = False) -> None:
+                 shared: dict, progress: bool = False, init: PlannerCheckpoint | None = None,
+                 zero_shot: bool = False) -> None:
         self.variant, self.features, self.cfg, self.llm, self.shared = variant, features, cfg, llm, shared
         self.name = variant.name
         self.progress = progress
+        #: ``init``: weights trained on another dataset; fine-tuned here, or used as they are (zero_shot).
+        self.init, self.zero_shot = init, zero_shot
 
     def fit(self, graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[PlanSample]) -> None:
         cfg = replace(self.cfg, directed=self.variant.directed)
-        key = (id(train), cfg)
+        key = (id(train), cfg, id(self.init), self.zero_shot)
+        if self.zero_shot and self.init is not None:
+            self.shared[key] = self.init
         if key not in self.shared:  # variants of one trained model train it once
-            self.shared.clear() if len(self.shared) > 4 else None
             self.shared[key] = train_llmeg(graph, train, val, self.features, self.features.name, cfg,
-                                           progress=self.progress)
+                                           progress=self.progress, init=self.init)
         checkpoint = self.shared[key]
         self.checkpoint = checkpoint
         self.graph = graph
@@ -217,7 +228,9 @@ class LLMEGMethod:
     def predict(self, sample: PlanSample, subtasks: Sequence[str]) -> PredictedPlan:
         subtasks = list(subtasks) or [sample.request]
         selection = self.selector.select(sample.request, subtasks)
-        if self.variant.order == "dfs":
+        if self.variant.order == "joint":
+            ordered = decode_along_edges(self.selector.step_top_log_probs(selection, 5), self.graph)
+        elif self.variant.order == "dfs":
             priority = dict(zip(self.selector.names, selection.request_probs().tolist()))
             ordered = dfs_order(selection.selected, self.graph, priority)
         else:

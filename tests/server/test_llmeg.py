@@ -95,6 +95,12 @@ def test_feature_cache_persists_and_skips_the_encoder(tmp_path: Path) -> None:
     assert calls == [["a new text"]]
 
 
+def test_text_prior_needs_the_vertices_own_encoder() -> None:
+    with pytest.raises(ValueError, match="text_prior"):
+        LLMEG(LLMEGConfig(vertex_dim=8, step_dim=6))
+    LLMEG(LLMEGConfig(vertex_dim=8, step_dim=6, text_prior=False))
+
+
 def test_request_logits_take_the_max_over_each_requests_subtasks() -> None:
     logits = torch.tensor([[0.0, 5.0], [3.0, -1.0], [1.0, 1.0]])
     owner = torch.tensor([0, 0, 1])
@@ -109,18 +115,18 @@ def test_selection_takes_each_subtasks_best_and_extras_above_threshold() -> None
 
 @pytest.mark.parametrize("directed", [False, True])
 def test_encoder_variants_run_on_a_directed_graph(directed: bool) -> None:
-    cfg = LLMEGConfig(vertex_dim=8, step_dim=6, graph_hidden=16, graph_dim=16, proj_dim=16, decoder_hidden=8,
+    cfg = LLMEGConfig(vertex_dim=8, step_dim=16, graph_hidden=16, graph_dim=16, proj_dim=16, decoder_hidden=8,
                       directed=directed)
     model = LLMEG(cfg).eval()
     edges = graph_edge_index([(0, 1), (1, 2)], 3, directed=directed)
     assert edges.shape[1] == (2 if directed else 4)
-    out = model(torch.randn(3, 8), edges, torch.randn(5, 6))
+    out = model(torch.randn(3, 8), edges, torch.randn(5, 16))
     assert out.shape == (5, 3) and torch.isfinite(out).all()
 
 
 def test_directed_encoder_tells_direction_apart() -> None:
     torch.manual_seed(0)
-    cfg = LLMEGConfig(vertex_dim=4, step_dim=4, graph_hidden=8, graph_dim=8, proj_dim=8, decoder_hidden=8,
+    cfg = LLMEGConfig(vertex_dim=4, step_dim=8, graph_hidden=8, graph_dim=8, proj_dim=8, decoder_hidden=8,
                       directed=True, dropout=0.0)
     model = LLMEG(cfg).eval()
     x = torch.eye(3, 4)

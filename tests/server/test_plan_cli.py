@@ -61,7 +61,8 @@ def test_train_planner_writes_checkpoint_and_metrics(tmp_path: Path) -> None:
                    "--out", str(out), "--epochs", "10", cache=tmp_path)
     assert proc.returncode == 0, proc.stderr
     metrics = json.loads(proc.stdout)
-    assert metrics["test_accuracy"] > metrics["untrained_test_accuracy"]
+    # The synthetic requests are easy: the zero-shot text prior alone may already solve them.
+    assert metrics["test_accuracy"] >= max(0.9, metrics["untrained_test_accuracy"])
     saved = json.loads(out.with_suffix(".metrics.json").read_text())
     assert saved["history"] and saved["test_accuracy"] == metrics["test_accuracy"]
     checkpoint = PlannerCheckpoint.load(out)

@@ -7,7 +7,7 @@ import random
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from server.planner.llmeg.order import dfs_order, generate_subgraph
+from server.planner.llmeg.order import decode_along_edges, dfs_order, generate_subgraph
 from shared.api_graph import ApiEdge, ApiGraph, ApiSpec
 
 
@@ -58,6 +58,26 @@ def test_dfs_variant_only_uses_graph_edges(case: tuple[ApiGraph, list[str], int]
     out = dfs_order(selected, graph, {v: rng.random() for v in selected})
     _check(graph, selected, out.nodes, out.links)
     assert sorted(out.nodes) == sorted(selected)
+
+
+@settings(max_examples=300, deadline=None)
+@given(graphs_and_selections(), st.integers(1, 6))
+def test_joint_decoding_only_uses_graph_edges(case: tuple[ApiGraph, list[str], int], n_subtasks: int) -> None:
+    graph, _, seed = case
+    rng = random.Random(seed)
+    scores = [{v: rng.uniform(-10, 0) for v in graph.names()} for _ in range(n_subtasks)]
+    out = decode_along_edges(scores, graph, top_k=3)
+    _check(graph, graph.names(), out.nodes, out.links)
+    assert 1 <= len(out.nodes) <= n_subtasks
+
+
+def test_joint_decoding_lets_the_graph_correct_a_subtask() -> None:
+    graph = ApiGraph(graph_id="g", apis=[ApiSpec(name=n, description=n) for n in ("search", "book", "cancel")],
+                     edges=[ApiEdge(source="search", target="book")])
+    # The second subtask slightly prefers "cancel", which cannot follow "search"; "book" can.
+    scores = [{"search": -0.1, "book": -3.0, "cancel": -3.0}, {"search": -5.0, "book": -1.2, "cancel": -1.0}]
+    out = decode_along_edges(scores, graph)
+    assert out.nodes == ("search", "book") and out.links == (("search", "book"),)
 
 
 def test_scorer_decides_among_allowed_candidates_only() -> None:

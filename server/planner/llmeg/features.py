@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,9 +37,18 @@ class TextEncoder(Protocol):
     def encode(self, texts: Sequence[str]) -> torch.Tensor: ...
 
 
+def name_as_words(name: str) -> str:
+    """"flight_search" → "flight search", "GetPersonMovieCredit" → "Get Person Movie Credit"."""
+    return re.sub(r"(?<=[a-z0-9])(?=[A-Z])", " ", name.replace("_", " "))
+
+
 def vertex_text(name: str, description: str) -> str:
-    """The text of one API as the encoders read it: the prompt, the name as words, the description."""
-    return f"{VERTEX_PROMPT}{name.replace('_', ' ')}: {description}"
+    """The text of one API as the encoders read it: the prompt, the name as words, the description.
+
+    Words, not identifiers: a sentence encoder reads "Get Person Movie Credit" far better than the
+    CamelCase token soup of "GetPersonMovieCredit".
+    """
+    return f"{VERTEX_PROMPT}{name_as_words(name)}: {description}"
 
 
 class SentenceFeatures:

@@ -4,6 +4,9 @@
     e_f = [eta e_g ; W e_w]                        eta, W: trainable projections; e_w: one subtask's embedding
     p   = sigmoid(MLP(e_f))                        one selection probability per (subtask, vertex)
 
+With ``text_prior`` the logit also gets a_s·cos(subtask, API text) + a_r·cos(request, API text), the
+zero-shot similarity the encoder already knows, with learnt scales.
+
 A request's probability for vertex v is the largest over its subtasks (a subtask asks for one API, a
 request for the union). e_g does not depend on the request, so at serving time it is computed once per
 graph and only the decoder runs per request: that is what keeps selection on a 260-API graph in the
@@ -44,6 +47,11 @@ class LLMEGConfig:
     negative_slope: float = 0.2
     directed: bool = False
     interaction: Interaction = "concat+product"
+    #: Add a learnt multiple of the cosine between the subtask's (and the request's) text vector and the
+    #: API's text vector to each logit. With few training samples (TMDB's folds: 73) the projections
+    #: cannot be learnt from scratch and the model overfits (validation accuracy 0.125 on fold 0); the
+    #: similarity the encoder already knows is a prior the rest of the network refines.
+    text_prior: bool = True
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -122,14 +130,40 @@ class LLMEG(nn.Module):
         self.step_proj = nn.Sequential(nn.Linear(cfg.step_dim, cfg.proj_dim), nn.LeakyReLU(cfg.negative_slope),
                                        nn.Dropout(cfg.dropout), nn.Linear(cfg.proj_dim, cfg.proj_dim))
         self.decoder = SelectionDecoder(cfg)
+        self.prior_scale = None
+        if cfg.text_prior:
+            if cfg.step_dim != 2 * cfg.vertex_dim:
+                raise ValueError("text_prior needs e_w = [subtask; request] from the vertices' own encoder")
+            # a_s, a_r: at the start the model ranks like the encoder's own cosine similarity ...
+            self.prior_scale = nn.Parameter(torch.tensor([10.0, 2.0]))
+            self.prior_bias = nn.Parameter(torch.tensor(-5.0))
+            # ... and the learnt part starts at zero (LLaMA-Adapter's zero-init gating, applied here):
+            # training moves away from the prior only as far as the data supports, which is what keeps
+            # a 73-sample fold from overfitting.
+            nn.init.zeros_(self.decoder.head[-1].weight)
+            nn.init.zeros_(self.decoder.head[-1].bias)
 
     def vertex_embeddings(self, x: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
-        """eta e_g, (N, proj_dim)."""
-        return self.eta(self.encoder(x, edge_index))
+        """eta e_g (N, proj_dim), followed by the vertices' normalised text vectors when ``text_prior`` is on.
+
+        One tensor, so a caller caches everything per-graph in one place.
+        """
+        projected = self.eta(self.encoder(x, edge_index))
+        if self.prior_scale is None:
+            return projected
+        return torch.cat([projected, nn.functional.normalize(x, dim=-1)], dim=-1)
 
     def step_logits(self, vertices: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
         """Selection logits of every vertex for every subtask: steps (..., D) → (..., N)."""
-        return self.decoder(vertices, self.step_proj(steps))
+        projected = vertices[:, :self.cfg.proj_dim]
+        logits = self.decoder(projected, self.step_proj(steps))
+        if self.prior_scale is not None:
+            text = vertices[:, self.cfg.proj_dim:]
+            d = self.cfg.vertex_dim
+            subtask = nn.functional.normalize(steps[..., :d], dim=-1) @ text.T
+            request = nn.functional.normalize(steps[..., d:], dim=-1) @ text.T
+            logits = logits + self.prior_scale[0] * subtask + self.prior_scale[1] * request + self.prior_bias
+        return logits
 
     def forward(self, x: torch.Tensor, edge_index: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
         return self.step_logits(self.vertex_embeddings(x, edge_index), steps)

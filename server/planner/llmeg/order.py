@@ -134,3 +134,37 @@ def combined_scorer(parts: Sequence[tuple[float, CandidateScorer]]) -> Candidate
         return total
 
     return score
+
+
+def decode_along_edges(step_scores: Sequence[Mapping[str, float]], graph: ApiGraph, *, beam_width: int = 4,
+                       top_k: int = 5, restart_penalty: float = 2.0) -> OrderedPlan:
+    """Choose and order together: one API per subtask, each next one a graph successor of the last.
+
+    ``step_scores[k]`` holds log p(v | subtask k) for (at least) the top candidates. At subtask k the
+    beam may take any of its ``top_k`` most probable APIs that the chain's last API has an edge to;
+    when none of them is reachable it starts a new chain (no link) at ``restart_penalty`` cost. So a
+    subtask whose best API cannot follow the previous step takes its best one that can — the graph
+    corrects the selector — and every link is still a graph edge. Consecutive subtasks that choose
+    the same API are one step.
+    """
+    beams: list[_Beam] = [_Beam()]
+    for scores in step_scores:
+        ranked = sorted(scores, key=scores.__getitem__, reverse=True)[:top_k]
+        grown: list[_Beam] = []
+        for beam in beams:
+            last = beam.path[-1] if beam.path else None
+            if last is not None and last in ranked:
+                # the subtask repeats the current API (a second sentence about the same call)
+                grown.append(_Beam(beam.path, beam.links, beam.score + scores[last]))
+            following = set(graph.successors(last)) if last is not None else set()
+            linked = [v for v in ranked if v in following and v not in beam.path]
+            if linked:
+                for v in linked:
+                    grown.append(_Beam(beam.path + [v], beam.links + [(last, v)], beam.score + scores[v]))
+            else:
+                penalty = restart_penalty if last is not None else 0.0
+                for v in (v for v in ranked if v not in beam.path):
+                    grown.append(_Beam(beam.path + [v], beam.links, beam.score + scores[v] - penalty))
+        beams = sorted(grown, key=lambda b: b.score, reverse=True)[:beam_width] or beams
+    best = beams[0]
+    return OrderedPlan(nodes=tuple(best.path), links=tuple(best.links))

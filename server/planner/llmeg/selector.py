@@ -75,6 +75,13 @@ class GraphSelector:
         chosen = select_vertices(probs, self.names, self.threshold if threshold is None else threshold)
         return Selection(probs=probs, selected=chosen)
 
+    def step_top_log_probs(self, selection: Selection, k: int) -> list[dict[str, float]]:
+        """log p(v | subtask) of each subtask's ``k`` most probable vertices (the joint decoder's input)."""
+        logp = selection.probs.clamp_min(1e-9).log()
+        top = torch.topk(logp, min(k, logp.shape[1]), dim=1)
+        return [{self.names[i]: float(v) for v, i in zip(vals.tolist(), idx.tolist(), strict=True)}
+                for vals, idx in zip(top.values, top.indices, strict=True)]
+
     def step_log_probs(self, selection: Selection) -> list[dict[str, float]]:
         """log p(v | subtask k) for the selected vertices, per subtask (the alignment scorer's input)."""
         index = {n: i for i, n in enumerate(self.names)}

@@ -44,6 +44,10 @@ class TrainConfig:
     seed: int = 0
     #: Epochs without a better validation accuracy before stopping.
     patience: int = 12
+    #: Optimiser steps before early stopping may end a run. A small training set (TMDB's CV folds: 73
+    #: samples, two batches an epoch) otherwise stops after ~26 steps, long before it has learnt anything;
+    #: epochs are extended until this many steps have run.
+    min_updates: int = 1500
     masked_steps: bool = True
     directed: bool = False
     interaction: Interaction = "concat+product"
@@ -140,8 +144,14 @@ def predict_step_probs(model: LLMEG, x: torch.Tensor, edge_index: torch.Tensor, 
 
 def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[PlanSample], features: CachedFeatures,
                 feature_source: str, cfg: TrainConfig | None = None, progress: bool = True,
-                on_epoch: Callable[[int, dict], None] | None = None) -> PlannerCheckpoint:
-    """Train on ``train``, keep the epoch best on ``val`` and calibrate the threshold there."""
+                on_epoch: Callable[[int, dict], None] | None = None,
+                init: PlannerCheckpoint | None = None) -> PlannerCheckpoint:
+    """Train on ``train``, keep the epoch best on ``val`` and calibrate the threshold there.
+
+    ``init``: start from another graph's trained weights (the network is graph-agnostic: it reads API
+    texts, not API identities), so a small dataset fine-tunes a model that already knows how subtasks
+    match API descriptions.
+    """
     if not train:
         raise ValueError("no training samples")
     cfg = cfg or TrainConfig()
@@ -156,12 +166,20 @@ def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[Plan
                          directed=cfg.directed, interaction=cfg.interaction)
     edge_index = graph_edge_index([(index[e.source], index[e.target]) for e in graph.edges], len(names),
                                   directed=cfg.directed)
+    if init is not None:
+        if init.config != config:
+            raise ValueError(f"cannot initialise from a checkpoint of another shape: {init.config} vs {config}")
+        config = init.config
     model = LLMEG(config)
+    if init is not None:
+        model.load_state_dict(init.state_dict)
     optimiser = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
     best: tuple[float, float, int, dict] | None = None
     history: list[dict] = []
-    bar = tqdm(range(cfg.epochs), desc="train planner", disable=not progress, unit="epoch")
+    batches_per_epoch = math.ceil(len(train_data) / cfg.batch_size)
+    epochs = max(cfg.epochs, math.ceil(cfg.min_updates / batches_per_epoch))
+    bar = tqdm(range(epochs), desc="train planner", disable=not progress, unit="epoch")
     for epoch in bar:
         model.train()
         total, batches = 0.0, 0
@@ -179,9 +197,9 @@ def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[Plan
         bar.set_postfix(loss=record["train_loss"], val_acc=record["val_accuracy"], tau=threshold)
         if on_epoch is not None:
             on_epoch(epoch + 1, record)
-        if best is None or val_acc > best[0]:
+        if best is None or val_acc >= best[0]:  # ties: the later, better-trained epoch
             best = (val_acc, threshold, epoch + 1, {k: v.detach().clone() for k, v in model.state_dict().items()})
-        elif epoch + 1 - best[2] >= cfg.patience:
+        elif epoch + 1 - best[2] >= cfg.patience and (epoch + 1) * batches_per_epoch >= cfg.min_updates:
             break
     assert best is not None
     val_acc, threshold, best_epoch, state = best
