@@ -45,9 +45,10 @@ class TrainConfig:
     #: Epochs without a better validation accuracy before stopping.
     patience: int = 12
     #: Optimiser steps before early stopping may end a run. A small training set (TMDB's CV folds: 73
-    #: samples, two batches an epoch) otherwise stops after ~26 steps, long before it has learnt anything;
+    #: samples, two batches an epoch) otherwise stops after ~26 steps, long before it has learnt anything
+    #: (300 and 1,500 gave the same TMDB figures);
     #: epochs are extended until this many steps have run.
-    min_updates: int = 1500
+    min_updates: int = 300
     masked_steps: bool = True
     directed: bool = False
     interaction: Interaction = "concat+product"
