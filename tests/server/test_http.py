@@ -13,7 +13,7 @@ def test_health_reports_model_graph_and_redis(client: TestClient) -> None:
     assert body["status"] == "ok" and body["redis"] is True
     assert body["model"].startswith("embedded:SmolLM2")
     assert body["graph_id"] == "ultrasound"
-    assert body["methods"] == {"route": "hidden-state-mlp", "plan": "llmeg:llm", "answer": "base-model"}
+    assert body["methods"] == {"route": "hidden-state-mlp", "plan": "llmeg:aligned", "answer": "base-model"}
 
 
 def test_route_endpoint(client: TestClient) -> None:

@@ -38,7 +38,7 @@ def thyroid_plan(services: Services) -> Plan:
 
 def test_default_plan_is_valid_and_inside_the_graph(services: Services, planner: LLMEGPlanner) -> None:
     result = services.plan(SCAN)
-    assert result.plan.planner == "llmeg:llm"
+    assert result.plan.planner == "llmeg:aligned"
     assert result.valid, result.violations
     apis = [s.api for s in result.plan.steps]
     assert apis[0] == "change_probe" and "execute_robot" in apis and apis[-1] == "publish_report"
