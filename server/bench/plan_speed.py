@@ -22,7 +22,7 @@ from shared.api_graph import ApiGraph
 
 def percentiles(values: list[float]) -> dict[str, float]:
     ordered = sorted(values)
-    cut = statistics.quantiles(ordered, n=100) if len(ordered) > 1 else [ordered[0]] * 99
+    cut = statistics.quantiles(ordered, n=100, method="inclusive") if len(ordered) > 1 else [ordered[0]] * 99
     return {"p50": round(cut[49], 3), "p95": round(cut[94], 3), "max": round(ordered[-1], 3)}
 
 

@@ -151,3 +151,12 @@ def test_training_rejects_an_empty_split(dataset, features) -> None:
         train_llmeg(dataset.graph, [], [], features, "minilm", TrainConfig(epochs=1), progress=False)
 
 
+
+
+def test_an_api_named_verbatim_is_certain_for_its_subtask(dataset, features, trained) -> None:  # noqa: ANN001
+    selector = GraphSelector(trained.build(), dataset.graph, features, trained.threshold)
+    out = selector.select("Scan the liver.", ["Call breath_hold now", "then something vague"])
+    names = dataset.graph.names()
+    assert float(out.probs[0, names.index("breath_hold")]) == 1.0
+    assert "breath_hold" in out.selected
+    assert selector.mentioned("use the breath_hold_extra tool") == []

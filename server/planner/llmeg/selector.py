@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -59,6 +60,10 @@ class GraphSelector:
         self.threshold = threshold
         self.names = graph.names()
         index = {n: i for i, n in enumerate(self.names)}
+        self._index = index
+        # Longest first, so "flight_search_by_date" wins over "flight_search".
+        alternatives = "|".join(re.escape(n) for n in sorted(self.names, key=len, reverse=True))
+        self._mention = re.compile(rf"(?<![\w])(?:{alternatives})(?![\w])") if self.names else None
         edges = [(index[e.source], index[e.target]) for e in graph.edges]
         edge_index = graph_edge_index(edges, len(self.names), directed=model.cfg.directed)
         with torch.inference_mode():
@@ -69,9 +74,21 @@ class GraphSelector:
         with torch.inference_mode():
             return torch.sigmoid(self.model.step_logits(self.vertices, steps))
 
+    def mentioned(self, subtask: str) -> list[int]:
+        """Vertices the subtask names verbatim ("Call flight_search to ...")."""
+        return [self._index[m] for m in self._mention.findall(subtask)] if self._mention else []
+
     def select(self, request: str, subtasks: Sequence[str], threshold: float | None = None) -> Selection:
+        """Probabilities and the selected set; an API a subtask names verbatim is certain for it.
+
+        Sentence vectors blur identifiers ("GetPersonMovieCredit" and "GetMovieCredit" embed alike), so
+        a subtask that spells an API's exact name gets probability 1 for it.
+        """
         subtasks = list(subtasks) or [request]
-        probs = self.probs_from_inputs(step_inputs(self.features, request, subtasks))
+        probs = self.probs_from_inputs(step_inputs(self.features, request, subtasks)).clone()
+        for row, subtask in enumerate(subtasks):
+            for vertex in self.mentioned(subtask):
+                probs[row, vertex] = 1.0
         chosen = select_vertices(probs, self.names, self.threshold if threshold is None else threshold)
         return Selection(probs=probs, selected=chosen)
 
