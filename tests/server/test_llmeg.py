@@ -45,8 +45,10 @@ def test_trained_model_beats_untrained_on_held_out_slice(dataset, features, trai
     untrained = LLMEG(trained.config).eval()
     before = selection_accuracy(trained, dataset.graph, held_out, features, untrained)
     after = selection_accuracy(trained, dataset.graph, held_out, features)
-    assert after >= 0.6, after
-    assert after > before + 0.4, (before, after)
+    # The untrained network still has the text-similarity prior (each subtask's most similar API), so
+    # it is no strawman; training must add at least 20 points on top of it.
+    assert after >= 0.9, after
+    assert after > before + 0.2, (before, after)
 
 
 def test_checkpoint_round_trip_gives_identical_probabilities(tmp_path: Path, dataset, features, trained) -> None:
