@@ -132,14 +132,13 @@ def _folds(dataset: PlanDataset, limit: int | None) -> list[tuple[list[str], lis
     if not dataset.folds:
         raise BenchError(f"dataset {dataset.name} has neither a training pool nor cross-validation folds")
     out = []
-    in_folds = {i for fold in dataset.folds for i in fold}
     for k, fold in enumerate(dataset.folds):
-        pool = [i for i in dataset.samples if i not in set(fold)]
+        held_out = set(fold)
+        pool = [i for i in dataset.samples if i not in held_out]
         train, val = split_validation(pool, seed=k)
         out.append((train, val, fold))
     if limit:
         out = [(tr, va, te[:max(1, limit // len(out))]) for tr, va, te in out]
-    assert in_folds
     return out
 
 

@@ -21,14 +21,7 @@ from server.llm.base import LLMBackend
 from server.planner.llmeg.checkpoint import PlannerCheckpoint
 from server.planner.llmeg.features import CachedFeatures
 from server.planner.llmeg.model import graph_edge_index
-from server.planner.llmeg.order import (
-    alignment_scorer,
-    combined_scorer,
-    decode_along_edges,
-    dfs_order,
-    generate_subgraph,
-)
-from server.planner.llmeg.planner import llm_order_scorer
+from server.planner.llmeg.planner import OrderMode, order_selection
 from server.planner.llmeg.selector import GraphSelector
 from server.planner.llmeg.training import TrainConfig, seed_everything, train_llmeg
 from server.planner.metrics import PredictedPlan
@@ -181,8 +174,8 @@ class GNN4TaskPlanRetriever:
             if not answers:
                 pick = ranked[0]
             else:
-                pick = next((n for n in ranked if n != answers[-1] and n in set(self.graph.successors(answers[-1]))),
-                            answers[-1])
+                following = set(self.graph.successors(answers[-1]))
+                pick = next((n for n in ranked if n != answers[-1] and n in following), answers[-1])
             if answers and pick == answers[-1]:
                 continue
             answers.append(pick)
@@ -194,7 +187,7 @@ class LLMEGVariant:
     """One way of running a trained LLMEG model."""
 
     name: str
-    order: str = "llm"  # "llm" (LLM + alignment), "aligned", "dfs", "joint" (choose along edges)
+    order: OrderMode = "llm"
     directed: bool = False
     calibrated: bool = True
 
@@ -228,16 +221,7 @@ class LLMEGMethod:
     def predict(self, sample: PlanSample, subtasks: Sequence[str]) -> PredictedPlan:
         subtasks = list(subtasks) or [sample.request]
         selection = self.selector.select(sample.request, subtasks)
-        if self.variant.order == "joint":
-            ordered = decode_along_edges(self.selector.step_top_log_probs(selection, 5), self.graph)
-        elif self.variant.order == "dfs":
-            priority = dict(zip(self.selector.names, selection.request_probs().tolist()))
-            ordered = dfs_order(selection.selected, self.graph, priority)
-        else:
-            aligned = alignment_scorer(self.selector.step_log_probs(selection))
-            scorer = aligned
-            if self.variant.order == "llm" and self.llm is not None and len(selection.selected) > 1:
-                scorer = combined_scorer([(1.0, aligned), (1.0, llm_order_scorer(self.llm, sample.request, subtasks))])
-            ordered = generate_subgraph(selection.selected, self.graph, scorer, restart=True)
+        ordered = order_selection(self.selector, selection, self.variant.order, request=sample.request,
+                                  subtasks=subtasks, llm=self.llm, restart=True)
         return PredictedPlan(nodes=ordered.nodes, links=ordered.links)
 

@@ -155,7 +155,7 @@ def test_training_rejects_an_empty_split(dataset, features) -> None:
 
 
 
-def test_an_api_named_verbatim_is_certain_for_its_subtask(dataset, features, trained) -> None:  # noqa: ANN001
+def test_an_api_named_verbatim_is_certain_for_its_subtask(dataset, features, trained) -> None:
     selector = GraphSelector(trained.build(), dataset.graph, features, trained.threshold)
     out = selector.select("Scan the liver.", ["Call breath_hold now", "then something vague"])
     names = dataset.graph.names()

@@ -130,17 +130,23 @@ class CachedFeatures:
         torch.save({"name": self.name, "texts": texts, "vectors": vectors}, tmp)
         tmp.replace(self._path)
 
-    def encode(self, texts: Sequence[str]) -> torch.Tensor:
-        """(len(texts), dim) float32 rows; only texts never seen before reach the encoder."""
+    def encode(self, texts: Sequence[str], remember: bool = True) -> torch.Tensor:
+        """(len(texts), dim) float32 rows; only texts never seen before reach the encoder.
+
+        ``remember=False`` (live requests) uses what is cached but keeps new texts out of it: the cache
+        holds datasets and API texts, and must neither grow nor be rewritten to disk per request.
+        """
         with self._lock:
             missing = list(dict.fromkeys(t for t in texts if t not in self._memory))
+            fresh: dict[str, torch.Tensor] = {}
             if missing:
-                fresh = self.encoder.encode(missing)
-                self._memory.update(zip(missing, fresh.unbind(0), strict=True))
-                self._write()
+                fresh = dict(zip(missing, self.encoder.encode(missing).unbind(0), strict=True))
+                if remember:
+                    self._memory.update(fresh)
+                    self._write()
             if not texts:
                 return torch.empty(0, self.dim)
-            return torch.stack([self._memory[t] for t in texts])
+            return torch.stack([self._memory[t] if t in self._memory else fresh[t] for t in texts])
 
 
 def build_features(source: FeatureSource, llm: LLMBackend | None, cache_dir: Path | None) -> CachedFeatures:

@@ -25,10 +25,11 @@ from server.planner.llmeg.order import (
     OrderedPlan,
     alignment_scorer,
     combined_scorer,
+    decode_along_edges,
     dfs_order,
     generate_subgraph,
 )
-from server.planner.llmeg.selector import GraphSelector, Selection
+from server.planner.llmeg.selector import GraphSelector, Selection, step_inputs
 from server.planner.output import PlannerOutput, live_control_output
 from server.planner.selection import make_chooser, spoken
 from server.planner.subtasks import decompose
@@ -36,8 +37,10 @@ from shared.api_graph import ApiCall, ApiGraph
 from shared.plan import Plan, chain_edges
 
 METHOD = "llmeg"
-OrderMode = Literal["llm", "aligned", "dfs"]
+OrderMode = Literal["llm", "aligned", "dfs", "joint"]
 Outcome = Literal["failed", "interrupted"]
+#: Candidates per subtask the joint decoder considers.
+JOINT_TOP_K = 5
 
 
 class ReplanError(ValueError):
@@ -63,6 +66,27 @@ def llm_order_scorer(llm: LLMBackend, request: str, subtasks: Sequence[str]) -> 
     return score
 
 
+def order_selection(selector: GraphSelector, selection: Selection, mode: OrderMode, *, request: str,
+                    subtasks: Sequence[str], llm: LLMBackend | None, beam_width: int = 3,
+                    restart: bool = False) -> OrderedPlan:
+    """The selected APIs as a chain inside the graph, by the ordering ``mode`` names.
+
+    - ``dfs``: the paper's "w/o subgraph" walk, most probable first;
+    - ``aligned``: the subgraph generator scored by the selector's subtask alignment;
+    - ``llm``: the same, plus the LLM's score for each allowed next API (needs ``llm``);
+    - ``joint``: one API per subtask, chosen and ordered together along edges (ignores the set).
+    """
+    graph = selector.graph
+    if mode == "joint":
+        return decode_along_edges(selector.step_top_log_probs(selection, JOINT_TOP_K), graph)
+    if mode == "dfs":
+        return dfs_order(selection.selected, graph, dict(zip(selector.names, selection.request_probs().tolist())))
+    scorer = alignment_scorer(selector.step_log_probs(selection))
+    if mode == "llm" and llm is not None and len(selection.selected) > 1:
+        scorer = combined_scorer([(1.0, scorer), (1.0, llm_order_scorer(llm, request, subtasks))])
+    return generate_subgraph(selection.selected, graph, scorer, beam_width=beam_width, restart=restart)
+
+
 class LLMEGPlanner:
     """A trained LLMEG selector bound to one graph, with the LLM for subtasks, order and arguments."""
 
@@ -82,14 +106,9 @@ class LLMEGPlanner:
         self.method = f"{METHOD}:{order}"
 
     # -- the stages ------------------------------------------------------------------------------
-    def order(self, request: str, subtasks: Sequence[str], selection: Selection, *, restart: bool = False) -> OrderedPlan:
-        if self.order_mode == "dfs":
-            priority = dict(zip(self.selector.names, selection.request_probs().tolist()))
-            return dfs_order(selection.selected, self.graph, priority)
-        aligned = alignment_scorer(self.selector.step_log_probs(selection))
-        scorer = aligned if self.order_mode == "aligned" else combined_scorer(
-            [(1.0, aligned), (1.0, llm_order_scorer(self.llm, request, subtasks))])
-        return generate_subgraph(selection.selected, self.graph, scorer, beam_width=self.beam_width, restart=restart)
+    def order(self, request: str, subtasks: Sequence[str], selection: Selection) -> OrderedPlan:
+        return order_selection(self.selector, selection, self.order_mode, request=request, subtasks=subtasks,
+                               llm=self.llm, beam_width=self.beam_width)
 
     def subtask_for(self, selection: Selection, subtasks: Sequence[str], api: str) -> str:
         """The subtask that asked for ``api`` most strongly (its arguments are read from that one)."""
@@ -110,9 +129,9 @@ class LLMEGPlanner:
                                   adapter=adapter)
         subtasks = subtasks or [request]
         t2 = time.perf_counter()
-        self.selector.features.encode([*subtasks, request])
+        inputs = step_inputs(self.selector.features, request, subtasks, remember=False)
         t3 = time.perf_counter()
-        selection = self.selector.select(request, subtasks)
+        selection = self.selector.select(request, subtasks, inputs=inputs)
         t4 = time.perf_counter()
         ordered = self.order(request, subtasks, selection)
         t5 = time.perf_counter()

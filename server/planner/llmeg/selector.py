@@ -13,12 +13,12 @@ from server.planner.llmeg.model import LLMEG, graph_edge_index
 from shared.api_graph import ApiGraph
 
 
-def step_inputs(features: CachedFeatures, request: str, subtasks: Sequence[str]) -> torch.Tensor:
+def step_inputs(features: CachedFeatures, request: str, subtasks: Sequence[str], remember: bool = True) -> torch.Tensor:
     """e_w for each subtask: its embedding beside the whole request's, (S, 2·dim).
 
     The request carries what a terse subtask leaves out ("check it" — check what?).
     """
-    vectors = features.encode([*subtasks, request])
+    vectors = features.encode([*subtasks, request], remember=remember)
     return torch.cat([vectors[:-1], vectors[-1:].expand(len(subtasks), -1)], dim=-1)
 
 
@@ -78,14 +78,18 @@ class GraphSelector:
         """Vertices the subtask names verbatim ("Call flight_search to ...")."""
         return [self._index[m] for m in self._mention.findall(subtask)] if self._mention else []
 
-    def select(self, request: str, subtasks: Sequence[str], threshold: float | None = None) -> Selection:
+    def select(self, request: str, subtasks: Sequence[str], threshold: float | None = None,
+               inputs: torch.Tensor | None = None) -> Selection:
         """Probabilities and the selected set; an API a subtask names verbatim is certain for it.
 
         Sentence vectors blur identifiers ("GetPersonMovieCredit" and "GetMovieCredit" embed alike), so
-        a subtask that spells an API's exact name gets probability 1 for it.
+        a subtask that spells an API's exact name gets probability 1 for it. ``inputs``: e_w rows already
+        computed by :func:`step_inputs` (otherwise embedded here, without growing the feature cache).
         """
         subtasks = list(subtasks) or [request]
-        probs = self.probs_from_inputs(step_inputs(self.features, request, subtasks)).clone()
+        if inputs is None:
+            inputs = step_inputs(self.features, request, subtasks, remember=False)
+        probs = self.probs_from_inputs(inputs).clone()
         for row, subtask in enumerate(subtasks):
             for vertex in self.mentioned(subtask):
                 probs[row, vertex] = 1.0
@@ -101,6 +105,5 @@ class GraphSelector:
 
     def step_log_probs(self, selection: Selection) -> list[dict[str, float]]:
         """log p(v | subtask k) for the selected vertices, per subtask (the alignment scorer's input)."""
-        index = {n: i for i, n in enumerate(self.names)}
         logp = selection.probs.clamp_min(1e-9).log()
-        return [{v: float(row[index[v]]) for v in selection.selected} for row in logp]
+        return [{v: float(row[self._index[v]]) for v in selection.selected} for row in logp]
