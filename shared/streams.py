@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from functools import partial
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 from uuid import uuid4
 
 from pydantic import (
@@ -95,9 +95,26 @@ class StreamNames:
         """Copies of what was accepted or refused, for later review."""
         return self._key("audit")
 
+    @property
+    def frames(self) -> str:
+        """Compressed ultrasound and camera frames (FrameEnvelope), ~10 Hz, trimmed to a bounded length."""
+        return self._key("frames")
+
+    @property
+    def done(self) -> str:
+        """The agent's record of completed steps (a Redis hash keyed by idempotency key and step)."""
+        return self._key("done")
+
+    def reports(self, department: str) -> str:
+        """Examination reports (ReportEnvelope) for one hospital department; shared by all robots."""
+        return f"{self.prefix}:reports:{_check_id('department', department)}"
+
     def all(self) -> tuple[str, ...]:
-        """Every stream key of this robot, e.g. to trim or delete them together."""
-        return (self.commands, self.control, self.events, self.telemetry, self.heartbeat, self.audit)
+        """Every per-robot key of this robot, e.g. to trim or delete them together."""
+        return (
+            self.commands, self.control, self.events, self.telemetry, self.heartbeat, self.audit,
+            self.frames, self.done,
+        )
 
 
 class _EnvelopeBase(BaseModel):
@@ -164,6 +181,72 @@ class TelemetryEnvelope(_EnvelopeBase):
     frame_id: str | None = None
 
 
+class TelemetrySample(BaseModel):
+    """One control-cycle sample inside a TelemetryBatchEnvelope (no envelope fields: the batch has them)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    t: float = Field(ge=0)
+    force_n: Vec3
+    torque_nm: Vec3
+    setpoint_n: float
+    tcp_pose: list[float] = Field(min_length=7, max_length=7)
+
+
+#: A batch is bounded so one entry stays far below MAX_ENTRY_BYTES (a sample is ~250 bytes of JSON).
+MAX_TELEMETRY_BATCH = 1000
+
+
+class TelemetryBatchEnvelope(_EnvelopeBase):
+    """Force/torque and pose at the control rate, sent in batches so 100+ Hz costs ~10 XADDs a second."""
+
+    kind: Literal["telemetry_batch"] = "telemetry_batch"
+    plan_id: str | None = None
+    step_index: int | None = None
+    samples: list[TelemetrySample] = Field(min_length=1, max_length=MAX_TELEMETRY_BATCH)
+
+
+class FrameEnvelope(_EnvelopeBase):
+    """One compressed image: an ultrasound B-mode frame or a camera frame, base64 of JPEG or PNG bytes."""
+
+    kind: Literal["frame"] = "frame"
+    frame_id: str = Field(min_length=1, max_length=200)
+    source: Literal["ultrasound", "camera_rgb", "camera_depth"]
+    t: float = Field(ge=0)
+    encoding: Literal["jpeg", "png"]
+    width: int = Field(gt=0, le=4096)
+    height: int = Field(gt=0, le=4096)
+    data_b64: str = Field(min_length=1)
+    plan_id: str | None = None
+    step_index: int | None = None
+
+
+class ForceSummary(BaseModel):
+    """How the contact force behaved during the scans of one examination."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    setpoint_n: float
+    mean_n: float
+    max_n: float
+    rmse_n: float
+    in_contact_s: float = Field(ge=0)
+
+
+class ReportEnvelope(_EnvelopeBase):
+    """An examination report, published to a department's stream by ``publish_report``."""
+
+    kind: Literal["report"] = "report"
+    report_id: str = Field(default_factory=lambda: uuid4().hex, min_length=1)
+    plan_id: str
+    department: str
+    organ: str | None = None
+    findings: list[str] = Field(default_factory=list)
+    measurements: dict[str, float] = Field(default_factory=dict)
+    key_frame_ids: list[str] = Field(default_factory=list)
+    force: ForceSummary | None = None
+
+
 class HeartbeatEnvelope(_EnvelopeBase):
     """Liveness of one side; ``seq`` lets the peer see missed beats and restarts (it starts again at 0)."""
 
@@ -186,13 +269,31 @@ class StepEventEnvelope(_EnvelopeBase):
     api: str
     status: StepStatus
     detail: str = ""
+    #: What a completed step produced (a measurement, a frame id, the new set-point), JSON-able.
+    result: dict[str, Any] = Field(default_factory=dict)
 
 
 Envelope = Annotated[
-    CommandEnvelope | ControlEnvelope | TelemetryEnvelope | HeartbeatEnvelope | StepEventEnvelope,
+    CommandEnvelope
+    | ControlEnvelope
+    | TelemetryEnvelope
+    | TelemetryBatchEnvelope
+    | FrameEnvelope
+    | ReportEnvelope
+    | HeartbeatEnvelope
+    | StepEventEnvelope,
     Field(discriminator="kind"),
 ]
-_ENVELOPE_TYPES = (CommandEnvelope, ControlEnvelope, TelemetryEnvelope, HeartbeatEnvelope, StepEventEnvelope)
+_ENVELOPE_TYPES = (
+    CommandEnvelope,
+    ControlEnvelope,
+    TelemetryEnvelope,
+    TelemetryBatchEnvelope,
+    FrameEnvelope,
+    ReportEnvelope,
+    HeartbeatEnvelope,
+    StepEventEnvelope,
+)
 ENVELOPE_KINDS: frozenset[str] = frozenset(t.model_fields["kind"].default for t in _ENVELOPE_TYPES)
 _ENVELOPE_ADAPTER: TypeAdapter[Envelope] = TypeAdapter(Envelope)
 

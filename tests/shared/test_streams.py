@@ -94,7 +94,12 @@ def test_stream_names_derive_from_one_robot_id() -> None:
     assert names.telemetry == "uspilot:cell-1:telemetry"
     assert names.heartbeat == "uspilot:cell-1:heartbeat"
     assert names.audit == "uspilot:cell-1:audit"
-    assert len(set(names.all())) == 6
+    assert names.frames == "uspilot:cell-1:frames"
+    assert names.done == "uspilot:cell-1:done"
+    assert names.reports("hepatology") == "uspilot:reports:hepatology"
+    with pytest.raises(ValueError, match="department"):
+        names.reports("a:b")
+    assert len(set(names.all())) == 8
     assert StreamNames.for_robot("cell-1", prefix="lab").commands == "lab:cell-1:commands"
 
 
