@@ -27,8 +27,8 @@ Why it is built the way it is:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import cv2
@@ -59,7 +59,7 @@ class UltrasoundConfig(BaseModel):
     attenuation_db_cm_mhz: float = 0.5
     fluid_attenuation_ratio: float = 0.05
     #: Time-gain compensation cancels this fraction of the soft-tissue round-trip loss.
-    tgc_fraction: float = 0.9
+    tgc_fraction: float = 0.95
     #: Posterior enhancement (or any net gain over TGC) is capped; a sonographer would turn TGC down.
     max_enhancement_db: float = 9.0
     #: Speckle grain (Gaussian blur of the complex field, in acquisition samples / lines).
