@@ -1,0 +1,163 @@
+"""``bench_redis``: the command -> acknowledgement round trip through real Redis Streams.
+
+What is timed, per message: the client XADDs a one-step CommandEnvelope to the commands stream; the agent
+(a real :class:`Agent` with a trivial runner, on its own thread and connection) reads it with XREADGROUP,
+decodes it, re-validates the plan against the graph, checks the done hash and the control stream, and
+XADDs the ``accepted`` step event; the client's blocking XREAD on the events stream returns it. The clock
+stops there. Between messages the client waits (untimed) for the plan's ``completed`` event, so every
+sample starts from an idle agent, as a real robot that runs one plan at a time would be.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import statistics
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+from uuid import uuid4
+
+import redis
+
+from robot_agent.daemon.agent import Agent
+from robot_agent.daemon.config import DaemonConfig
+from robot_agent.daemon.control_inbox import ControlInbox
+from robot_agent.daemon.protocol import StepContext, StepOutcome
+from shared.plan import Plan
+from shared.streams import CommandEnvelope, StepEventEnvelope, decode_entry, encode_entry
+
+
+class TrivialRunner:
+    """Completes every step at once: the bench measures the daemon and Redis, not motion."""
+
+    def run_step(self, ctx: StepContext) -> StepOutcome:
+        return StepOutcome("completed")
+
+    def safe_stop(self, reason: str) -> None:
+        pass
+
+
+def _percentiles(ms: list[float]) -> dict[str, float]:
+    """p50/p99 by the inclusive method (the data's own min and max are the 0th and 100th percentiles)."""
+    cuts = statistics.quantiles(ms, n=100, method="inclusive")
+    return {"p50": round(cuts[49], 4), "p99": round(cuts[98], 4), "max": round(max(ms), 4)}
+
+
+def _wait_event(client: redis.Redis, stream: str, last: list[str], key: str, status: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        reply = client.xread({stream: last[0]}, count=100, block=int(timeout_s * 1000))
+        for _s, items in reply or []:
+            for raw_id, fields in items:
+                last[0] = raw_id.decode()
+                env = decode_entry(fields)
+                if isinstance(env, StepEventEnvelope) and env.idempotency_key == key and env.status == status:
+                    return
+    raise TimeoutError(f"no {status!r} event for {key} within {timeout_s}s")
+
+
+def bench_redis(
+    n: int = 2000,
+    *,
+    redis_url: str = "redis://127.0.0.1:6379/0",
+    warmup: int = 50,
+    timeout_s: float = 5.0,
+    in_process: bool = False,
+) -> dict[str, Any]:
+    """Round-trip latency of ``n`` commands (after ``warmup`` untimed ones), in milliseconds.
+
+    The agent runs in a child process by default (as on the robot PC, its own interpreter, so client and
+    agent do not share a GIL); ``in_process=True`` runs it on a thread instead. Runs under a fresh key prefix and deletes every key it made. Returns
+    ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms": {...}}``.
+    """
+    if n < 2:
+        raise ValueError("bench_redis needs n >= 2 for percentiles")
+    prefix = f"uspilot-bench-{uuid4().hex[:8]}"
+    config = DaemonConfig(redis_url=redis_url, stream_prefix=prefix, robot_id="bench", block_ms=1000,
+                          consumer="bench-agent", heartbeat_period_s=1.0)
+    names = config.names
+    client = redis.Redis.from_url(redis_url, socket_connect_timeout=2, socket_timeout=timeout_s + 5)
+    stop = _start_agent(config, in_process)
+    plan = Plan(request="bench", graph_id=config.graph, planner="bench", steps=[{"api": "locate_patient"}])
+    last = ["$"]
+    newest = client.xrevrange(names.events, count=1)
+    last[0] = newest[0][0].decode() if newest else "0-0"
+    samples: list[float] = []
+    try:
+        for k in range(warmup + n):
+            key = f"bench-{k}"
+            fields = encode_entry(CommandEnvelope(robot_id="bench", idempotency_key=key, plan=plan))
+            t0 = time.perf_counter()
+            client.xadd(names.commands, fields)
+            _wait_event(client, names.events, last, key, "accepted", timeout_s)
+            t1 = time.perf_counter()
+            _wait_event(client, names.events, last, key, "completed", timeout_s)
+            if k >= warmup:
+                samples.append((t1 - t0) * 1000)
+        poll = bench_control_poll(client, names.control, robot_id="bench")
+    finally:
+        stop()
+        keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
+        if keys:
+            client.delete(*keys)
+        client.close()
+    return {"n": len(samples), "round_trip_ms": _percentiles(samples),
+            "mean_ms": round(statistics.fmean(samples), 4), "control_poll_ms": poll,
+            "agent": "thread" if in_process else "process"}
+
+
+def _agent_main(config_json: str) -> None:
+    from robot_agent.daemon.agent import run_agent
+
+    run_agent(DaemonConfig.model_validate_json(config_json), TrivialRunner())
+
+
+def _start_agent(config: DaemonConfig, in_process: bool) -> Callable[[], None]:
+    """Start the bench agent; returns a function that stops it. Returns once the agent consumes."""
+    if in_process:
+        agent = Agent(config, TrivialRunner())
+        agent.start()
+        thread = threading.Thread(target=agent.run_forever, name="bench-agent", daemon=True)
+        thread.start()
+
+        def stop_thread() -> None:
+            agent.stop()
+            thread.join(timeout=5)
+            agent.close()
+
+        return stop_thread
+    ctx = multiprocessing.get_context("spawn")
+    proc = ctx.Process(target=_agent_main, args=(config.model_dump_json(),), name="bench-agent", daemon=True)
+    proc.start()
+    probe = redis.Redis.from_url(config.redis_url, socket_connect_timeout=2)
+    try:
+        deadline = time.monotonic() + 30
+        while not probe.xlen(config.names.heartbeat):  # the first beat is sent after start() finished
+            if time.monotonic() > deadline or not proc.is_alive():
+                proc.kill()
+                raise RuntimeError("bench agent process did not start")
+            time.sleep(0.02)
+    finally:
+        probe.close()
+
+    def stop_process() -> None:
+        proc.terminate()  # SIGTERM: run_agent stops after the current command
+        proc.join(timeout=5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+
+    return stop_process
+
+
+def bench_control_poll(client: redis.Redis, stream: str, *, robot_id: str, n: int = 2000) -> dict[str, float]:
+    """Cost of one non-blocking control poll (what the guard does every control cycle), in ms."""
+    inbox = ControlInbox(client, stream=stream, robot_id=robot_id, count=32)
+    inbox.start_at_latest()
+    times: list[float] = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        inbox.poll()
+        times.append((time.perf_counter() - t0) * 1000)
+    return _percentiles(times)

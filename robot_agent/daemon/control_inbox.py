@@ -1,0 +1,212 @@
+"""Live control: the control stream read from inside the motion loop, turned into per-cycle verdicts.
+
+Why a non-blocking XREAD per control cycle rather than a reader thread: an interrupt then takes effect on
+the very cycle whose poll reads it (no hand-off, no lock, no extra latency hidden in a queue), and the
+cost is one loopback round trip per poll (~0.05-0.1 ms, see ``bench_control_poll``), i.e. a few percent of
+a 2 ms cycle at 500 Hz. Where that is too much, ``control_poll_interval_s`` polls every few ms instead;
+the guarantee is then "within one cycle of the poll that reads it", and the poll spacing bounds the rest.
+
+Consumer groups are not used here on purpose: control is a broadcast of the operator's intent, only the
+latest matters, and an agent that starts must not replay yesterday's interrupts. The inbox therefore
+starts at the stream's latest id at agent start and remembers the last id it read.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+import redis
+
+from robot_agent.control.cycle import CycleDecision, CycleSample, Verdict
+from robot_agent.daemon.publisher import LinkState, TelemetryPublisher
+from shared.errors import EnvelopeError
+from shared.streams import ControlEnvelope, decode_entry
+
+log = logging.getLogger(__name__)
+
+#: (entry id, raw fields, error) for a control entry that must not be acted on.
+MalformedHandler = Callable[[str, dict[bytes, bytes], str], None]
+
+
+def _text(raw: bytes | str) -> str:
+    return raw.decode() if isinstance(raw, bytes) else raw
+
+
+class ControlInbox:
+    """Non-blocking reader of one robot's control stream, resuming after the last id it saw."""
+
+    def __init__(
+        self,
+        client: redis.Redis,
+        *,
+        stream: str,
+        robot_id: str,
+        count: int,
+        on_malformed: MalformedHandler | None = None,
+    ) -> None:
+        self._r, self.stream, self._robot_id, self._count = client, stream, robot_id, count
+        self._on_malformed = on_malformed
+        self.last_id = "0-0"
+        self.polls = 0
+
+    def start_at_latest(self) -> str:
+        """Skip everything already in the stream ("$" resolved to a concrete id, so nothing sent between
+        two polls is missed, which a literal "$" in a non-blocking XREAD would do)."""
+        newest = self._r.xrevrange(self.stream, count=1)
+        self.last_id = _text(newest[0][0]) if newest else "0-0"
+        return self.last_id
+
+    def poll(self) -> list[ControlEnvelope]:
+        """Control entries that arrived since the last poll (at most ``count``); raises RedisError."""
+        self.polls += 1
+        return self.handle_reply(self._r.xread({self.stream: self.last_id}, count=self._count))
+
+    def queue_poll(self, pipe: Any) -> None:
+        """Add this poll's XREAD to a caller's pipeline (saves a round trip); pass the reply to
+        :meth:`handle_reply`."""
+        self.polls += 1
+        pipe.xread({self.stream: self.last_id}, count=self._count)
+
+    def handle_reply(self, reply: Any) -> list[ControlEnvelope]:
+        out: list[ControlEnvelope] = []
+        for _stream, items in reply or []:
+            for raw_id, fields in items:
+                entry_id = _text(raw_id)
+                self.last_id = entry_id
+                try:
+                    env = decode_entry(fields)
+                    if not isinstance(env, ControlEnvelope):
+                        raise EnvelopeError(f"a {env.kind!r} entry on the control stream")
+                    if env.robot_id != self._robot_id:
+                        raise EnvelopeError(f"control for robot {env.robot_id!r}, this is {self._robot_id!r}")
+                except EnvelopeError as exc:
+                    log.warning("control entry %s refused: %s", entry_id, exc)
+                    if self._on_malformed is not None:
+                        self._on_malformed(entry_id, dict(fields), str(exc))
+                    continue
+                out.append(env)
+        return out
+
+
+class ControlGuard:
+    """The daemon's :class:`~robot_agent.control.cycle.CycleGuard`: control stream -> per-cycle verdicts.
+
+    - ``interrupt`` -> HOLD on every cycle until ``continue`` (the plan pauses, it is not ended);
+    - ``estop`` -> ABORT, latched: the agent ends the plan (remaining steps skipped), calls safe_stop and
+      refuses motion until :meth:`~robot_agent.daemon.agent.Agent.reset_estop` clears the latch; a
+      ``continue`` does *not* clear an e-stop;
+    - ``increase_force`` / ``decrease_force`` -> a new set-point request (relative ``delta_n``, applied to
+      the last requested set-point, so two quick requests add up); the controller clamps and ramps;
+    - a lost Redis link -> ABORT, so the agent can stop safely and reconnect.
+
+    Every sample is forwarded to the telemetry publisher first, so motion loops publish nothing themselves.
+    """
+
+    def __init__(
+        self,
+        inbox: ControlInbox,
+        *,
+        link: LinkState,
+        telemetry: TelemetryPublisher | None = None,
+        poll_interval_s: float = 0.0,
+        on_estop: Callable[[ControlEnvelope], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._inbox, self._link, self._telemetry = inbox, link, telemetry
+        self._poll_interval_s, self._on_estop, self._clock = poll_interval_s, on_estop, clock
+        self._last_poll = float("-inf")
+        self.held = False
+        self.estopped = False
+        self.estop_reason = ""
+        self._pending_delta = 0.0
+        self._target: float | None = None
+        self.abort_reason: str | None = None
+        self.cycles = 0
+        self.applied: list[ControlEnvelope] = []  # bounded by _APPLIED_KEEP, for tests and diagnostics
+
+    _APPLIED_KEEP = 100
+
+    def begin_plan(self) -> None:
+        """Forget the previous plan's force requests (the controller starts each plan from its default)."""
+        self._pending_delta = 0.0
+        self._target = None
+
+    def request_abort(self, reason: str) -> None:
+        """ABORT every cycle from now on (agent shutdown); not an e-stop, so nothing is latched in Redis."""
+        self.abort_reason = reason
+
+    def latch_estop(self, reason: str) -> None:
+        self.estopped = True
+        self.estop_reason = reason
+
+    def clear_estop(self) -> None:
+        self.estopped = False
+        self.estop_reason = ""
+        self.held = False
+
+    def apply(self, env: ControlEnvelope) -> None:
+        if env.action == "interrupt":
+            self.held = True
+        elif env.action == "continue":
+            self.held = False
+        elif env.action == "estop":
+            self.latch_estop(env.reason or "estop")
+            if self._on_estop is not None:
+                self._on_estop(env)
+        elif env.action == "increase_force":
+            self._pending_delta += float(env.delta_n or 0.0)
+        elif env.action == "decrease_force":
+            self._pending_delta -= float(env.delta_n or 0.0)
+        self.applied.append(env)
+        del self.applied[: -self._APPLIED_KEEP]
+        log.info("control %s applied (held=%s estopped=%s)", env.action, self.held, self.estopped)
+
+    def poll(self) -> list[ControlEnvelope]:
+        """Read and apply pending control entries; a Redis failure marks the link lost instead of raising."""
+        self._last_poll = self._clock()
+        if self._link.lost:
+            return []
+        try:
+            envs = self._inbox.poll()
+            for env in envs:
+                self.apply(env)
+        except redis.RedisError as exc:
+            self._link.mark_lost(f"control poll failed: {exc}")
+            return []
+        return envs
+
+    def queue_poll(self, pipe: Any) -> None:
+        """Pipelined variant of :meth:`poll`: queue the read now, :meth:`apply_reply` its reply later."""
+        self._last_poll = self._clock()
+        self._inbox.queue_poll(pipe)
+
+    def apply_reply(self, reply: Any) -> list[ControlEnvelope]:
+        envs = self._inbox.handle_reply(reply)
+        for env in envs:
+            self.apply(env)
+        return envs
+
+    def on_cycle(self, sample: CycleSample) -> CycleDecision:
+        self.cycles += 1
+        if self._telemetry is not None:
+            self._telemetry.add_cycle(sample)
+        if self._clock() - self._last_poll >= self._poll_interval_s:
+            self.poll()
+        setpoint: float | None = None
+        if self._pending_delta:
+            base = self._target if self._target is not None else float(sample.setpoint_n)
+            self._target = max(0.0, base + self._pending_delta)
+            self._pending_delta = 0.0
+            setpoint = self._target
+        if self._link.lost:
+            return CycleDecision(Verdict.ABORT, setpoint, f"redis link lost: {self._link.reason}")
+        if self.estopped:
+            return CycleDecision(Verdict.ABORT, setpoint, f"e-stop: {self.estop_reason}")
+        if self.abort_reason is not None:
+            return CycleDecision(Verdict.ABORT, setpoint, self.abort_reason)
+        if self.held:
+            return CycleDecision(Verdict.HOLD, setpoint, "interrupted by operator")
+        return CycleDecision(Verdict.RUN, setpoint)

@@ -1,0 +1,78 @@
+"""The boundary between the daemon (streams, recovery, bookkeeping) and whoever moves the arm.
+
+The daemon knows nothing about MuJoCo, skills or controllers; an executor implements :class:`StepRunner`.
+The runner's motion loops call ``ctx.guard.on_cycle(sample)`` every control cycle and obey the verdict:
+that one call is how interrupts, e-stops and force changes reach the motion, and it also feeds telemetry
+(the guard forwards every sample to the telemetry publisher), so a runner never publishes cycle samples
+itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+from robot_agent.control.cycle import CycleGuard
+from shared.api_graph import ApiCall
+from shared.plan import Plan
+
+OutcomeStatus = Literal["completed", "failed", "interrupted"]
+
+
+class FrameSink(Protocol):
+    """Where a runner sends images (B-mode, camera); rate-limited to ~10 Hz per source by the daemon."""
+
+    def publish_frame(
+        self,
+        *,
+        frame_id: str,
+        source: Literal["ultrasound", "camera_rgb", "camera_depth"],
+        t: float,
+        encoding: Literal["jpeg", "png"],
+        width: int,
+        height: int,
+        data: bytes,
+    ) -> bool: ...
+
+
+class TelemetrySink(Protocol):
+    """Extra telemetry outside the guarded loops (rarely needed: the guard already forwards each sample)."""
+
+    def add_cycle(self, sample: Any) -> None: ...
+
+    def flush(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class StepContext:
+    """Everything one step needs; valid only for the duration of ``run_step``."""
+
+    plan: Plan
+    step_index: int
+    call: ApiCall
+    idempotency_key: str
+    guard: CycleGuard
+    telemetry: TelemetrySink
+    frames: FrameSink
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """How a step ended. ``interrupted`` means the guard said ABORT (e-stop, lost link) or motion was cut
+    short; ``failed`` means the step could not do its job (no contact, IK failure). ``result`` must be
+    JSON-able: it is stored in the done hash and sent on the events stream."""
+
+    status: OutcomeStatus
+    detail: str = ""
+    result: dict[str, Any] = field(default_factory=dict)
+
+
+class StepRunner(Protocol):
+    def run_step(self, ctx: StepContext) -> StepOutcome:
+        """Execute ``ctx.call``; long-running; must call ``ctx.guard.on_cycle`` from every motion loop."""
+        ...
+
+    def safe_stop(self, reason: str) -> None:
+        """Stop motion, retract the probe, hold. Called after an e-stop, a lost Redis link, a failed or
+        interrupted step, and at start when a plan was cut short by a crash. Must be idempotent."""
+        ...
