@@ -173,6 +173,24 @@ class Agent:
             self.heartbeat.stop()
         self.r.close()
 
+    def run(self) -> None:
+        """:meth:`start` (waiting with backoff while Redis is unreachable, as when the robot PC boots
+        before Redis), then :meth:`run_forever`, then :meth:`close`."""
+        backoff = self.config.reconnect_initial_s
+        try:
+            while not self._stop.is_set():
+                try:
+                    self.start()
+                    break
+                except (redis.ConnectionError, redis.TimeoutError) as exc:
+                    log.warning("redis not reachable at start (%s); retrying in %.2fs", exc, backoff)
+                    self.r.connection_pool.disconnect()
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, self.config.reconnect_max_s)
+            self.run_forever()
+        finally:
+            self.close()
+
     def run_forever(self) -> None:
         """Process commands until :meth:`stop`; a lost link -> safe_stop, reconnect with backoff, recover."""
         backoff = self.config.reconnect_initial_s
@@ -460,21 +478,8 @@ def run_agent(config: DaemonConfig, runner: StepRunner, *, install_signals: bool
     agent = Agent(config, runner)
     if install_signals:
         def _stop(signum: int, _frame: Any) -> None:
-            log.info("signal %d: stopping after the current command", signum)
+            log.info("signal %d: stopping", signum)
             agent.stop()
         signal.signal(signal.SIGTERM, _stop)
         signal.signal(signal.SIGINT, _stop)
-    backoff = config.reconnect_initial_s
-    while True:  # Redis may be down when the robot PC boots: wait for it, as after any outage
-        try:
-            agent.start()
-            break
-        except (redis.ConnectionError, redis.TimeoutError) as exc:
-            log.warning("redis not reachable at start (%s); retrying in %.2fs", exc, backoff)
-            agent.r.connection_pool.disconnect()
-            time.sleep(backoff)
-            backoff = min(backoff * 2, config.reconnect_max_s)
-    try:
-        agent.run_forever()
-    finally:
-        agent.close()
+    agent.run()
