@@ -34,17 +34,46 @@ from robot_agent.daemon.control_inbox import ControlGuard, ControlInbox
 from robot_agent.daemon.heartbeat import HeartbeatThread
 from robot_agent.daemon.protocol import StepContext, StepOutcome, StepRunner
 from robot_agent.daemon.publisher import EventPublisher, FramePublisher, LinkState, TelemetryPublisher
-from robot_agent.daemon.steps_store import DoneStore
+from robot_agent.daemon.steps_store import DoneStore, outcome_field, step_field
 from shared.api_graph import ApiGraph
 from shared.errors import EnvelopeError
 from shared.graph_io import load_shipped_graph
 from shared.plan import PlanValidationError, ensure_valid
 from shared.streams import CommandEnvelope, StepEventEnvelope, decode_entry
+from shared.version import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
 
 RESTART_DETAIL = "agent restarted mid-plan"
 LINK_LOST_DETAIL = "connection to Redis lost mid-plan"
+
+
+# KEYS: done hash, e-stop key, events stream, audit stream.
+# ARGV: events maxlen, audit maxlen, schema version, n lookup fields, <n fields>, audit verdict, audit time,
+#       entry id, idempotency key, plan id, <accepted event bodies>.
+# Returns {published (0/1), latched (0/1), <n HMGET values>}; publishes only if no field exists and no latch.
+_ACCEPT_LUA = """
+local n = tonumber(ARGV[4])
+local fields = {}
+for i = 1, n do fields[i] = ARGV[4 + i] end
+local values = redis.call('HMGET', KEYS[1], unpack(fields))
+local latched = redis.call('EXISTS', KEYS[2])
+local clean = latched == 0
+for i = 1, n do if values[i] then clean = false end end
+local published = 0
+if clean then
+  local base = 4 + n
+  for i = base + 6, #ARGV do
+    redis.call('XADD', KEYS[3], 'MAXLEN', '~', ARGV[1], '*', 'v', ARGV[3], 'kind', 'step_event', 'body', ARGV[i])
+  end
+  redis.call('XADD', KEYS[4], 'MAXLEN', '~', ARGV[2], '*', 'verdict', ARGV[base + 1], 'at', ARGV[base + 2],
+             'entry_id', ARGV[base + 3], 'idempotency_key', ARGV[base + 4], 'plan_id', ARGV[base + 5])
+  published = 1
+end
+local out = {published, latched}
+for i = 1, n do out[2 + i] = values[i] end
+return out
+"""
 
 
 class LinkLost(Exception):
@@ -102,6 +131,7 @@ class Agent:
         self._busy = False
         self._stopped_for_outage = False
         self.r = make_client(config)
+        self._accept = self.r.register_script(_ACCEPT_LUA)
         self._wire(self.r)
         self.heartbeat: HeartbeatThread | None = None
 
@@ -301,11 +331,21 @@ class Agent:
         plan, key = env.plan, env.idempotency_key
         steps = plan.steps
         ev = self.events.event
-        # One round trip for the done-hash lookup and the control poll: this is the path to "accepted".
+        # The path to "accepted" is one round trip: the control poll and a script that looks the key up
+        # in the done hash, checks the e-stop latch and, only if both are clear, XADDs the accepted events
+        # and the audit entry. Doing the check and the publish server-side saves a round trip per command.
         pipe = self.r.pipeline(transaction=False)
-        self.done.queue_lookup(pipe, key, len(steps))
         self.guard.queue_poll(pipe)
-        lookup_reply, control_reply = pipe.execute()
+        accepted = [ev(plan.plan_id, key, i, c.api, "accepted") for i, c in enumerate(steps)]
+        self._accept(
+            keys=[self.names.done, self.config.estop_key, self.names.events, self.names.audit],
+            args=[self.config.maxlen.events, self.config.maxlen.audit, SCHEMA_VERSION, 1 + len(steps),
+                  outcome_field(key), *(step_field(key, i) for i in range(len(steps))),
+                  "accepted", f"{time.time():.6f}", entry_id, key, plan.plan_id,
+                  *(e.model_dump_json() for e in accepted)],
+            client=pipe,
+        )
+        control_reply, (published, _latched, *lookup_reply) = pipe.execute()
         previous, done_before = self.done.parse_lookup(lookup_reply)
         self.guard.apply_reply(control_reply)
         if previous is not None:
@@ -330,20 +370,21 @@ class Agent:
 
         self._busy = True
         try:
-            return self._run_steps(entry_id, env)
+            return self._run_steps(entry_id, env, already_accepted=bool(published))
         finally:
             self._busy = False
             self.telemetry.set_context(None, None)
             self.frames.set_context(None, None)
 
-    def _run_steps(self, entry_id: str, env: CommandEnvelope) -> str:
+    def _run_steps(self, entry_id: str, env: CommandEnvelope, *, already_accepted: bool = False) -> str:
         plan, key = env.plan, env.idempotency_key
         steps = plan.steps
         ev = self.events.event
-        pipe = self.r.pipeline(transaction=False)
-        self.events.audit("accepted", pipe=pipe, entry_id=entry_id, idempotency_key=key, plan_id=plan.plan_id)
-        self.events.publish(*(ev(plan.plan_id, key, i, c.api, "accepted") for i, c in enumerate(steps)), pipe=pipe)
-        pipe.execute()
+        if not already_accepted:
+            pipe = self.r.pipeline(transaction=False)
+            self.events.publish(*(ev(plan.plan_id, key, i, c.api, "accepted") for i, c in enumerate(steps)), pipe=pipe)
+            self.events.audit("accepted", pipe=pipe, entry_id=entry_id, idempotency_key=key, plan_id=plan.plan_id)
+            pipe.execute()
         self.guard.begin_plan()
         results: dict[int, dict[str, Any]] = {}
         for i, call in enumerate(steps):

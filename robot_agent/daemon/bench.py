@@ -4,8 +4,8 @@ What is timed, per message: the client XADDs a one-step CommandEnvelope to the c
 (a real :class:`Agent` with a trivial runner, on its own thread and connection) reads it with XREADGROUP,
 decodes it, re-validates the plan against the graph, checks the done hash and the control stream, and
 XADDs the ``accepted`` step event; the client's blocking XREAD on the events stream returns it. The clock
-stops there. Between messages the client waits (untimed) for the plan's ``completed`` event, so every
-sample starts from an idle agent, as a real robot that runs one plan at a time would be.
+stops there. Between messages the client waits (untimed) for the plan's ``completed`` event and the XACK, so
+every sample starts from an idle agent, as a real robot that runs one plan at a time would be.
 """
 
 from __future__ import annotations
@@ -57,6 +57,15 @@ def _wait_event(client: redis.Redis, stream: str, last: list[str], key: str, sta
     raise TimeoutError(f"no {status!r} event for {key} within {timeout_s}s")
 
 
+def _wait_idle(client: redis.Redis, stream: str, group: str, timeout_s: float) -> None:
+    """Until the agent has XACK'd (its last write per command), so the next sample starts from idle."""
+    deadline = time.monotonic() + timeout_s
+    while client.xpending(stream, group)["pending"]:
+        if time.monotonic() > deadline:
+            raise TimeoutError("agent did not acknowledge")
+        time.sleep(0.0002)
+
+
 def bench_redis(
     n: int = 2000,
     *,
@@ -93,6 +102,7 @@ def bench_redis(
             _wait_event(client, names.events, last, key, "accepted", timeout_s)
             t1 = time.perf_counter()
             _wait_event(client, names.events, last, key, "completed", timeout_s)
+            _wait_idle(client, names.commands, config.group, timeout_s)
             if k >= warmup:
                 samples.append((t1 - t0) * 1000)
         poll = bench_control_poll(client, names.control, robot_id="bench")
