@@ -47,8 +47,10 @@ class SegmentationConfig(BaseModel):
     dynamic_range_db: float = 32.0
     #: Otsu classes further apart than this fraction of the expected contrast mean "organ in view".
     split_fraction: float = 0.6
-    #: Depth-trend flattening for solid organs: passes, minimum background pixels per row, smoothing.
-    flatten_passes: int = 1
+    #: Levels above median + this x expected contrast are enhancement artefacts, not organ or background.
+    outlier_contrast_fraction: float = 2.0
+    #: Depth-trend flattening (faint organs only): below this contrast, with at least flatten_min_px
+    #: pixels per row, smoothed over flatten_sigma_rows rows.
     flatten_below_db: float = 3.0
     flatten_min_px: int = 8
     flatten_sigma_rows: float = 12.0
@@ -57,13 +59,12 @@ class SegmentationConfig(BaseModel):
     #: Upper bound of a solid organ's level, in the same units (1 = its expected level).
     upper_fraction: float = 1.8
     #: Anechoic threshold as a fraction of the background grey level.
-    anechoic_fraction: float = 0.45
+    anechoic_fraction: float = 0.55
     #: A frame whose field of view is darker than this (median grey) carries no echoes (no contact).
     min_signal_level: float = 12.0
     morph_radius_px: int = 3
     #: Components smaller than this are speckle, not organs.
-    min_area_mm2: float = 6.0
-    min_area_px: int = 60
+    min_area_px: int = 150
     #: Holes smaller than this fraction of a component are speckle and get filled.
     max_hole_fraction: float = 0.08
     #: Components with more than this fraction of their pixels on the field-of-view border are air gaps
@@ -147,6 +148,10 @@ def _solid_candidates(smooth: np.ndarray, tissue: np.ndarray, expected: float,
                       cfg: SegmentationConfig) -> tuple[np.ndarray, float]:
     """Pixels at the organ's expected level, and the background level the threshold was set from."""
     vals = smooth[tissue]
+    if expected > 0:
+        # Leave out what is far brighter than any organ here (posterior enhancement): it would pull the
+        # two-class split up and put the organ in with the background.
+        vals = vals[vals < float(np.median(vals)) + cfg.outlier_contrast_fraction * expected]
     # Two-class split: if the bright class stands out by a good part of the expected contrast, the organ
     # is in view and the dark class is the background; otherwise the frame is mostly background.
     otsu_t, _ = cv2.threshold(np.clip(vals, 0, 255).astype(np.uint8).reshape(-1, 1), 0, 255,
@@ -233,11 +238,6 @@ def segment(
             # organs: a large bright one (the liver) fills whole rows and would be flattened away.
             smooth = _flatten_depth(smooth, tissue, cfg)
         cand, background = _solid_candidates(smooth, tissue, expected, cfg)
-        # Then re-estimate the trend from the background alone (the first pass's organ left out).
-        for _ in range(cfg.flatten_passes):
-            keep_out = cv2.dilate(cand.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
-            smooth = _flatten_depth(smooth, tissue & ~keep_out, cfg)
-            cand, background = _solid_candidates(smooth, tissue, expected, cfg)
 
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * cfg.morph_radius_px + 1,) * 2)
     m = cv2.morphologyEx(cand.astype(np.uint8), cv2.MORPH_OPEN, k)
@@ -321,17 +321,17 @@ class Measurement:
     details: dict[str, float]
 
 
-def measure(mask: np.ndarray, spacing_mm: float, metric: Metric = "size") -> Measurement:
+def measure(mask: np.ndarray, spacing_mm: float, metric: Metric = "size",
+            image: np.ndarray | None = None) -> Measurement:
     """The graph's measure_organ metric from a 2-D mask with isotropic ``spacing_mm``.
 
     * ``size``: the longest in-plane extent (major axis of the fitted ellipse), mm.
     * ``diameter``: area-equivalent circle diameter, mm (a vessel's lumen in cross-section).
     * ``volume``: prolate-ellipsoid estimate ``pi/6 * L * W * W`` from the two in-plane axes, mL (one
       plane cannot see the third axis; a sonographer would measure it in the orthogonal plane).
-    * ``wall_thickness`` / ``intima_media_thickness``: width of the bright rim just outside the lumen,
-      estimated as the mean distance from the lumen edge to where the rim falls to half its peak; here
-      approximated from the mask alone as 1/10 of the equivalent diameter bounded to typical values, as
-      the simulated walls have no modelled layers. Reported so the API answers, flagged in ``details``.
+    * ``wall_thickness`` / ``intima_media_thickness``: needs the ``image``: the width of the bright rim
+      around the lumen, from the mean intensity of rings at growing distance outside the mask (distance
+      transform), where the profile stays above half-way between its peak and the tissue level beyond.
     """
     m = np.asarray(mask, dtype=bool)
     area_px = int(m.sum())
@@ -339,10 +339,11 @@ def measure(mask: np.ndarray, spacing_mm: float, metric: Metric = "size") -> Mea
         raise ValueError("empty mask: nothing to measure")
     area_mm2 = area_px * spacing_mm**2
     eq_d = 2.0 * math.sqrt(area_mm2 / math.pi)
-    pts = np.argwhere(m)[:, ::-1].astype(np.float32)
+    pts = np.argwhere(m).astype(np.float64)
     if len(pts) >= 5:
-        (_, _), (ax1, ax2), _ = cv2.fitEllipse(pts)
-        major, minor = max(ax1, ax2) * spacing_mm, min(ax1, ax2) * spacing_mm
+        # A uniform filled ellipse of semi-axis a has variance a^2/4 along it: full axis = 4 sqrt(var).
+        evals = np.clip(np.linalg.eigvalsh(np.cov(pts.T)), 0.0, None)
+        major, minor = 4.0 * math.sqrt(evals[1]) * spacing_mm, 4.0 * math.sqrt(evals[0]) * spacing_mm
     else:
         major = minor = eq_d
     details = {"area_mm2": area_mm2, "major_mm": major, "minor_mm": minor, "equivalent_diameter_mm": eq_d}
@@ -353,6 +354,30 @@ def measure(mask: np.ndarray, spacing_mm: float, metric: Metric = "size") -> Mea
     if metric == "volume":
         return Measurement(metric, math.pi / 6.0 * major * minor * minor / 1000.0, "mL", details)
     if metric in ("wall_thickness", "intima_media_thickness"):
-        wall = float(np.clip(eq_d / 10.0, 0.4, 3.0))
-        return Measurement(metric, wall, "mm", {**details, "approximate": 1.0})
+        if image is None:
+            raise ValueError(f"{metric} needs the image, not only the mask")
+        return Measurement(metric, _rim_thickness_mm(m, np.asarray(image), spacing_mm), "mm", details)
     raise ValueError(f"unknown metric {metric!r}")
+
+
+def _rim_thickness_mm(mask: np.ndarray, image: np.ndarray, spacing_mm: float, reach_mm: float = 4.0) -> float:
+    """Width (mm) of the bright rim just outside ``mask``: full width at half height of the ring profile."""
+    img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    dist = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5) * spacing_mm
+    step = max(spacing_mm, 0.1)
+    edges = np.arange(0.0, reach_mm + step, step)
+    prof = np.array([float(img[(dist > a) & (dist <= a + step)].mean()) if np.any((dist > a) & (dist <= a + step))
+                     else np.nan for a in edges[:-1]])
+    prof = prof[~np.isnan(prof)]
+    if prof.size < 4:
+        raise ValueError("no tissue around the mask to measure a wall in")
+    peak = int(np.argmax(prof))
+    base = float(np.median(prof[len(prof) // 2:]))
+    half = 0.5 * (float(prof[peak]) + base)
+    lo = peak
+    while lo > 0 and prof[lo - 1] >= half:
+        lo -= 1
+    hi = peak
+    while hi < prof.size - 1 and prof[hi + 1] >= half:
+        hi += 1
+    return float((hi - lo + 1) * step)
