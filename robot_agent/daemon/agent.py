@@ -44,6 +44,8 @@ from shared.version import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
 
+#: A refused plan gets one ``rejected`` event per step, up to this many (a hostile entry cannot flood).
+MAX_REJECT_EVENTS = 100
 RESTART_DETAIL = "agent restarted mid-plan"
 LINK_LOST_DETAIL = "connection to Redis lost mid-plan"
 
@@ -188,6 +190,10 @@ class Agent:
         stored = self.r.get(self.config.estop_key)
         if stored is not None:
             self.guard.latch_estop(f"latched before start: {stored.decode(errors='replace')}")
+        elif self.guard.estopped:
+            # Redis came back without the latch (restarted without persistence): the agent's memory wins,
+            # an outage must never be what clears an e-stop.
+            self.r.set(self.config.estop_key, json.dumps({"reason": self.guard.estop_reason}))
         self._stopped_for_outage = False
         self.recover(recovery_detail)
 
@@ -235,6 +241,15 @@ class Agent:
                 self.run_once()
             except (redis.ConnectionError, redis.TimeoutError, LinkLost) as exc:
                 self._on_outage(str(exc) or type(exc).__name__)
+                needs_setup = True
+                self._stop.wait(backoff)
+                backoff = min(backoff * 2, self.config.reconnect_max_s)
+            except Exception:
+                # A bug (ours or a runner's) must not leave the arm moving or the daemon dead. Stop the arm;
+                # the setup path then reports whatever command was in flight (it is still pending) as
+                # interrupted, exactly as after a crash, instead of retrying it.
+                log.exception("unexpected error in the agent loop")
+                self._safe_stop("agent error")
                 needs_setup = True
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, self.config.reconnect_max_s)
@@ -312,7 +327,8 @@ class Agent:
         )
         if plan_id:
             key = key or f"entry-{entry_id}"
-            evs = [self.events.event(plan_id, key, i, api, "rejected", error[:2000]) for i, api in enumerate(apis)]
+            evs = [self.events.event(plan_id, key, i, api, "rejected", error[:2000])
+                   for i, api in enumerate(apis[:MAX_REJECT_EVENTS])]
             self.events.publish(*(evs or [self.events.event(plan_id, key, 0, "", "rejected", error[:2000])]), pipe=pipe)
         self.consumer.ack(entry_id, pipe=pipe)
         pipe.execute()
@@ -334,6 +350,7 @@ class Agent:
         # The path to "accepted" is one round trip: the control poll and a script that looks the key up
         # in the done hash, checks the e-stop latch and, only if both are clear, XADDs the accepted events
         # and the audit entry. Doing the check and the publish server-side saves a round trip per command.
+        was_latched = self.guard.estopped
         pipe = self.r.pipeline(transaction=False)
         self.guard.queue_poll(pipe)
         accepted = [ev(plan.plan_id, key, i, c.api, "accepted") for i, c in enumerate(steps)]
@@ -345,9 +362,13 @@ class Agent:
                   *(e.model_dump_json() for e in accepted)],
             client=pipe,
         )
-        control_reply, (published, _latched, *lookup_reply) = pipe.execute()
+        control_reply, (published, latched, *lookup_reply) = pipe.execute()
         previous, done_before = self.done.parse_lookup(lookup_reply)
-        self.guard.apply_reply(control_reply)
+        if was_latched and not latched:
+            # The latch key was deleted since we latched: reset from outside (``reset-estop`` CLI).
+            log.warning("e-stop latch cleared externally")
+            self.guard.clear_estop()
+        self.guard.apply_reply(control_reply)  # after the above, so an e-stop in this very poll re-latches
         if previous is not None:
             # Duplicate delivery (a server retry, a redelivery): acknowledge, report, never re-execute.
             pipe = self.r.pipeline(transaction=True)
@@ -362,10 +383,17 @@ class Agent:
         if done_before:
             # Same key, steps done, no outcome: a plan that was cut short elsewhere. Never resume blindly.
             return self._report_cut_short(entry_id, env, "plan already partly executed; not resumed")
-        if self.guard.estopped:
+        if self.guard.estopped and not published:
+            # Refused before anything was accepted. No outcome is recorded: the command never ran, so the
+            # same idempotency key may run after a reset (it is not "already done").
             why = f"e-stop latched ({self.guard.estop_reason}); reset required before motion"
-            self._finish(entry_id, key, {"status": "rejected", "detail": why},
-                         [ev(plan.plan_id, key, i, c.api, "rejected", why) for i, c in enumerate(steps)])
+            tx = self.r.pipeline(transaction=True)
+            self.events.publish(*(ev(plan.plan_id, key, i, c.api, "rejected", why) for i, c in enumerate(steps)),
+                                pipe=tx)
+            self.events.audit("rejected", pipe=tx, entry_id=entry_id, idempotency_key=key, plan_id=plan.plan_id,
+                              error=why)
+            self.consumer.ack(entry_id, pipe=tx)
+            tx.execute()
             return "rejected"
 
         self._busy = True

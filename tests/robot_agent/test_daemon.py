@@ -244,15 +244,39 @@ def test_estop_aborts_skips_the_rest_and_latches(
         # Latched: a continue does not clear it, and the next plan is refused without moving.
         send_control(redis_client, stream_names, "continue")
         send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "after")
-        wait_for(lambda: _outcome(redis_client, stream_names, "after"), what="refusal")
+        wait_for(lambda: events(redis_client, stream_names, "after"), what="refusal")
         assert [e.status for e in events(redis_client, stream_names, "after")] == ["rejected"]
+        assert "e-stop" in events(redis_client, stream_names, "after")[0].detail
+        wait_for(lambda: _pending(redis_client, stream_names) == 0, what="refusal acked")
         assert not any("after" in line for line in runner.log)
         assert redis_client.exists(cfg.estop_key)
         agent.reset_estop("test")
         assert not redis_client.exists(cfg.estop_key)
-        send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "after-reset")
-        wait_for(lambda: _outcome(redis_client, stream_names, "after-reset"), what="run after reset")
-    assert runner.log[-2:] == ["start after-reset:0", "end after-reset:0"]
+        # The refused key was never "done": re-sent after the reset, it runs.
+        send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "after")
+        wait_for(lambda: _outcome(redis_client, stream_names, "after"), what="run after reset")
+    assert runner.log[-2:] == ["start after:0", "end after:0"]
+
+
+def test_reset_estop_cli_clears_the_latch_of_a_running_agent(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
+) -> None:
+    import subprocess
+    import sys
+
+    runner = FakeRunner(cycles=1)
+    with running_agent(agent_config(stream_names, redis_url), runner) as agent:
+        send_control(redis_client, stream_names, "estop")
+        wait_for(lambda: agent.guard.estopped, what="latched")
+        proc = subprocess.run(
+            [sys.executable, "-m", "robot_agent.daemon", "reset-estop", "--redis-url", redis_url,
+             "--prefix", stream_names.prefix, "--robot-id", stream_names.robot_id],
+            check=False, capture_output=True, text=True, timeout=60,
+        )
+        assert proc.returncode == 0 and "cleared" in proc.stdout, proc.stdout + proc.stderr
+        send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "go")
+        wait_for(lambda: _outcome(redis_client, stream_names, "go"), what="runs after CLI reset")
+    assert runner.log == ["start go:0", "end go:0"]
 
 
 def test_estop_latch_survives_an_agent_restart(
@@ -266,8 +290,9 @@ def test_estop_latch_survives_an_agent_restart(
     with running_agent(cfg, runner) as agent2:
         assert agent2.guard.estopped
         send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "x")
-        wait_for(lambda: _outcome(redis_client, stream_names, "x"), what="refusal")
+        wait_for(lambda: events(redis_client, stream_names, "x"), what="refusal")
     assert runner.log == []
+    assert [e.status for e in events(redis_client, stream_names, "x")] == ["rejected"]
 
 
 def test_force_changes_become_setpoint_requests(
