@@ -346,7 +346,7 @@ def test_telemetry_batches_are_dense_and_streams_stay_trimmed(
     redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
 ) -> None:
     names = stream_names
-    cfg = agent_config(names, redis_url, maxlen={"telemetry": 1000, "heartbeat": 10})
+    cfg = agent_config(names, redis_url, maxlen={"telemetry": 1000})
     runner = FakeRunner(cycles=250, cycle_s=0.002)  # ~0.5 s at <= 500 Hz
     with running_agent(cfg, runner):
         send_command(redis_client, names, make_plan(CHAIN[:1]), "tel")
@@ -378,7 +378,6 @@ def test_telemetry_batches_are_dense_and_streams_stay_trimmed(
     assert tel.batches_sent == 600 and frames.sent == 600
     assert redis_client.xlen(names.telemetry) <= 5 + 100
     assert redis_client.xlen(names.frames) <= 20 + 100
-    assert redis_client.xlen(names.heartbeat) <= 10 + 100
 
 
 def test_frames_are_rate_limited_per_source(redis_client: redis.Redis, stream_names: StreamNames) -> None:
@@ -436,3 +435,37 @@ def test_handle_entry_can_be_driven_directly(stream_names: StreamNames, redis_ur
         assert agent.handle_entry("0-2", fields) == "duplicate"
     finally:
         agent.close()
+
+
+class _RaisingRunner(FakeRunner):
+    def run_step(self, ctx):  # type: ignore[no-untyped-def]
+        if ctx.call.api == "position_patient":
+            raise RuntimeError("IK exploded")
+        return super().run_step(ctx)
+
+
+def test_a_runner_exception_fails_the_step_and_the_daemon_goes_on(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
+) -> None:
+    runner = _RaisingRunner(cycles=1)
+    with running_agent(agent_config(stream_names, redis_url), runner):
+        send_command(redis_client, stream_names, make_plan(CHAIN[:3]), "boom")
+        wait_for(lambda: _outcome(redis_client, stream_names, "boom"), what="outcome")
+        send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "fine")
+        wait_for(lambda: _outcome(redis_client, stream_names, "fine"), what="next command")
+    failed = [e for e in events(redis_client, stream_names, "boom") if e.status == "failed"]
+    assert [(e.step_index, "IK exploded" in e.detail) for e in failed] == [(1, True)]
+    assert [s for s in statuses(events(redis_client, stream_names, "boom")) if s[1] == "skipped"] == [(2, "skipped")]
+    assert len(runner.safe_stops) == 1
+    assert _outcome(redis_client, stream_names, "fine")["status"] == "completed"
+
+
+def test_heartbeat_stream_stays_trimmed(redis_client: redis.Redis, stream_names: StreamNames) -> None:
+    from robot_agent.daemon.heartbeat import HeartbeatThread
+
+    hb = HeartbeatThread(redis_client, robot_id=stream_names.robot_id, stream=stream_names.heartbeat, maxlen=10,
+                         period_s=1.0, state=lambda: "idle", link=LinkState())
+    for _ in range(500):
+        assert hb.beat()
+    assert hb.seq == 500
+    assert redis_client.xlen(stream_names.heartbeat) <= 10 + 100
