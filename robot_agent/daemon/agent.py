@@ -48,6 +48,7 @@ log = logging.getLogger(__name__)
 MAX_REJECT_EVENTS = 100
 RESTART_DETAIL = "agent restarted mid-plan"
 LINK_LOST_DETAIL = "connection to Redis lost mid-plan"
+AGENT_ERROR_DETAIL = "agent error mid-plan"
 
 
 # KEYS: done hash, e-stop key, events stream, audit stream.
@@ -104,7 +105,7 @@ def _json_safe(result: dict[str, Any]) -> dict[str, Any]:
 def _peek_ids(fields: dict[bytes, bytes]) -> tuple[str | None, str | None, list[str]]:
     """Best effort plan id, idempotency key and step APIs of an entry that failed to decode."""
     try:
-        body = json.loads(fields.get(b"body", b"") or b"")
+        body = json.loads(fields.get(b"body") or fields.get("body") or b"")  # type: ignore[call-overload]
         plan = body.get("plan") or {}
         plan_id = plan.get("plan_id") if isinstance(plan.get("plan_id"), str) else None
         key = body.get("idempotency_key") if isinstance(body.get("idempotency_key"), str) else None
@@ -133,7 +134,7 @@ class Agent:
         self._busy = False
         self._stopped_for_outage = False
         self.r = make_client(config)
-        self._accept = self.r.register_script(_ACCEPT_LUA)
+        self._accept_sha = ""  # loaded in _setup (again after every reconnect: Redis may have restarted)
         self._wire(self.r)
         self.heartbeat: HeartbeatThread | None = None
 
@@ -183,6 +184,7 @@ class Agent:
 
     def _setup(self, recovery_detail: str, *, fresh_inbox: bool) -> None:
         self.r.ping()
+        self._accept_sha = self.r.script_load(_ACCEPT_LUA)
         self.link.clear()
         self.consumer.ensure_group(self.config.group_start_id)
         if fresh_inbox:
@@ -231,17 +233,18 @@ class Agent:
         """Process commands until :meth:`stop`; a lost link -> safe_stop, reconnect with backoff, recover."""
         backoff = self.config.reconnect_initial_s
         needs_setup = False
+        detail = LINK_LOST_DETAIL
         while not self._stop.is_set():
             try:
                 if needs_setup:
-                    self._setup(LINK_LOST_DETAIL, fresh_inbox=False)
+                    self._setup(detail, fresh_inbox=False)
                     needs_setup = False
                     backoff = self.config.reconnect_initial_s
                     log.info("reconnected to redis")
                 self.run_once()
             except (redis.ConnectionError, redis.TimeoutError, LinkLost) as exc:
                 self._on_outage(str(exc) or type(exc).__name__)
-                needs_setup = True
+                needs_setup, detail = True, LINK_LOST_DETAIL
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, self.config.reconnect_max_s)
             except Exception:
@@ -250,7 +253,7 @@ class Agent:
                 # interrupted, exactly as after a crash, instead of retrying it.
                 log.exception("unexpected error in the agent loop")
                 self._safe_stop("agent error")
-                needs_setup = True
+                needs_setup, detail = True, AGENT_ERROR_DETAIL
                 self._stop.wait(backoff)
                 backoff = min(backoff * 2, self.config.reconnect_max_s)
 
@@ -350,19 +353,26 @@ class Agent:
         # The path to "accepted" is one round trip: the control poll and a script that looks the key up
         # in the done hash, checks the e-stop latch and, only if both are clear, XADDs the accepted events
         # and the audit entry. Doing the check and the publish server-side saves a round trip per command.
+        # (EVALSHA directly, not a redis-py Script object: in a pipeline that costs a SCRIPT EXISTS round
+        # trip every time.)
         was_latched = self.guard.estopped
-        pipe = self.r.pipeline(transaction=False)
-        self.guard.queue_poll(pipe)
         accepted = [ev(plan.plan_id, key, i, c.api, "accepted") for i, c in enumerate(steps)]
-        self._accept(
-            keys=[self.names.done, self.config.estop_key, self.names.events, self.names.audit],
-            args=[self.config.maxlen.events, self.config.maxlen.audit, SCHEMA_VERSION, 1 + len(steps),
-                  outcome_field(key), *(step_field(key, i) for i in range(len(steps))),
-                  "accepted", f"{time.time():.6f}", entry_id, key, plan.plan_id,
-                  *(e.model_dump_json() for e in accepted)],
-            client=pipe,
-        )
-        control_reply, (published, latched, *lookup_reply) = pipe.execute()
+        keys = [self.names.done, self.config.estop_key, self.names.events, self.names.audit]
+        args = [self.config.maxlen.events, self.config.maxlen.audit, SCHEMA_VERSION, 1 + len(steps),
+                outcome_field(key), *(step_field(key, i) for i in range(len(steps))),
+                "accepted", f"{time.time():.6f}", entry_id, key, plan.plan_id,
+                *(e.model_dump_json() for e in accepted)]
+        for attempt in (1, 2):
+            pipe = self.r.pipeline(transaction=False)
+            self.guard.queue_poll(pipe)
+            pipe.evalsha(self._accept_sha, len(keys), *keys, *args)
+            try:
+                control_reply, (published, latched, *lookup_reply) = pipe.execute()
+                break
+            except redis.exceptions.NoScriptError:  # SCRIPT FLUSH behind our back: load and retry once
+                if attempt == 2:
+                    raise
+                self._accept_sha = self.r.script_load(_ACCEPT_LUA)
         previous, done_before = self.done.parse_lookup(lookup_reply)
         if was_latched and not latched:
             # The latch key was deleted since we latched: reset from outside (``reset-estop`` CLI).
