@@ -378,6 +378,8 @@ class Agent:
             # The latch key was deleted since we latched: reset from outside (``reset-estop`` CLI).
             log.warning("e-stop latch cleared externally")
             self.guard.clear_estop()
+        elif latched and not self.guard.estopped:
+            self.guard.latch_estop("e-stop latch set in Redis")  # the key is authoritative either way
         self.guard.apply_reply(control_reply)  # after the above, so an e-stop in this very poll re-latches
         if previous is not None:
             # Duplicate delivery (a server retry, a redelivery): acknowledge, report, never re-execute.

@@ -469,3 +469,17 @@ def test_heartbeat_stream_stays_trimmed(redis_client: redis.Redis, stream_names:
         assert hb.beat()
     assert hb.seq == 500
     assert redis_client.xlen(stream_names.heartbeat) <= 10 + 100
+
+
+def test_latch_key_set_in_redis_refuses_motion(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
+) -> None:
+    """The persisted latch is authoritative: set by another process while the agent runs, it still refuses."""
+    cfg = agent_config(stream_names, redis_url)
+    runner = FakeRunner(cycles=1)
+    with running_agent(cfg, runner):
+        redis_client.set(cfg.estop_key, '{"reason": "panel button"}')
+        send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "k")
+        wait_for(lambda: events(redis_client, stream_names, "k"), what="refusal")
+    assert [e.status for e in events(redis_client, stream_names, "k")] == ["rejected"]
+    assert runner.log == []
