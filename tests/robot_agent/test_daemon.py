@@ -483,3 +483,23 @@ def test_latch_key_set_in_redis_refuses_motion(
         wait_for(lambda: events(redis_client, stream_names, "k"), what="refusal")
     assert [e.status for e in events(redis_client, stream_names, "k")] == ["rejected"]
     assert runner.log == []
+
+
+def test_poll_interval_reads_every_few_ms_and_holds_on_the_reading_cycle(
+    redis_client: redis.Redis, stream_names: StreamNames
+) -> None:
+    """With ``control_poll_interval_s`` > 0 the guard polls less often than it cycles; an interrupt then
+    takes effect on the cycle whose poll reads it, so the delay is bounded by the poll spacing."""
+    now = [0.0]
+    inbox = ControlInbox(redis_client, stream=stream_names.control, robot_id=stream_names.robot_id, count=8)
+    inbox.start_at_latest()
+    guard = ControlGuard(inbox, link=LinkState(), poll_interval_s=0.005, clock=lambda: now[0])
+    verdicts = []
+    for k in range(20):  # 20 cycles at 500 Hz = 40 ms
+        now[0] = k * 0.002
+        if k == 7:
+            send_control(redis_client, stream_names, "interrupt")
+        verdicts.append(guard.on_cycle(sample(now[0])).verdict)
+    assert inbox.polls == 7  # t = 0, 6, 12, 18, 24, 30, 36 ms: every third cycle, not every cycle
+    assert verdicts[:9] == [Verdict.RUN] * 9  # sent at cycle 7 (14 ms); the next poll is at cycle 9 (18 ms)
+    assert verdicts[9:] == [Verdict.HOLD] * 11
