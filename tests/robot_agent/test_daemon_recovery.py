@@ -42,7 +42,7 @@ def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
 
 def _spawn_agent(config_json: str, redis_url: str, log_key: str) -> subprocess.Popen:
     env = {**os.environ, "USPILOT_TEST_RUNNER_REDIS": redis_url, "USPILOT_TEST_RUNNER_LOG": log_key,
-           "USPILOT_TEST_RUNNER_CYCLES": "50", "PYTHONPATH": str(REPO_ROOT)}
+           "USPILOT_TEST_RUNNER_CYCLES": "100", "PYTHONPATH": str(REPO_ROOT)}
     return subprocess.Popen(
         [sys.executable, "-m", "robot_agent.daemon", "run", "--runner",
          "tests.robot_agent.test_daemon_support:make_subprocess_runner", "--config-json", config_json,
@@ -70,7 +70,7 @@ def test_sigkill_mid_plan_neither_loses_nor_repeats_a_step(
     first = _spawn_agent(cfg, redis_url, log_key)
     try:
         wait_for(lambda: redis_client.xlen(names.heartbeat), timeout=30, what="agent up")
-        send_command(redis_client, names, make_plan(), "A")  # 5 steps, ~0.2 s each
+        send_command(redis_client, names, make_plan(), "A")  # 5 steps, ~0.4 s each
         send_command(redis_client, names, make_plan(CHAIN[:2]), "B")  # queued behind A, not yet delivered
         wait_for(lambda: (2, "started") in statuses(events(redis_client, names, "A")), what="step 2 started")
         first.send_signal(signal.SIGKILL)
