@@ -358,9 +358,8 @@ def find_body(rgb: np.ndarray, depth: np.ndarray, camera: CameraModel,
     )
 
 
-def _skin_height(points: np.ndarray, mask: np.ndarray, xy: np.ndarray, radius: float) -> tuple[float, float]:
-    """Median skin height near world point ``xy`` and the fraction of the disc the camera saw."""
-    p = points[mask]
+def _skin_height(p: np.ndarray, xy: np.ndarray, radius: float) -> tuple[float, float]:
+    """Median height of the seen skin points ``p`` (N, 3) near world point ``xy``; NaN, 0 where none."""
     d2 = np.sum((p[:, :2] - xy) ** 2, axis=1)
     near = p[d2 <= radius**2]
     if near.size == 0:
@@ -382,7 +381,7 @@ def localise_organs(
     """
     cfg = config or LocalisationConfig()
     body = find_body(rgb, depth, camera, cfg)
-    pts = camera.deproject(depth)
+    skin_pts = camera.deproject(depth)[body.seen].astype(np.float64)
     length = float(np.linalg.norm(body.vertex_xy - body.crotch_xy))
     out: dict[str, OrganLocalisation] = {}
     for key in organs or list(ATLAS):
@@ -390,21 +389,20 @@ def localise_organs(
             raise KeyError(f"no atlas rule for {key!r}; known: {sorted(ATLAS)}")
         a = ATLAS[key]
         xy = body.crotch_xy + a.along * length * body.axis + a.lateral * body.trunk_half_width * body.right
-        z, seen = _skin_height(pts, body.seen, xy, cfg.height_radius_m)
+        z, seen = _skin_height(skin_pts, xy, cfg.height_radius_m)
         if not math.isfinite(z):
             # Occluded (the arm above it): fall back to the nearest body points, with less confidence.
-            p = pts[body.seen]
-            d2 = np.sum((p[:, :2] - xy) ** 2, axis=1)
-            z = float(np.median(p[np.argsort(d2)[:50], 2]))
+            d2 = np.sum((skin_pts[:, :2] - xy) ** 2, axis=1)
+            z = float(np.median(skin_pts[np.argsort(d2)[:50], 2]))
             seen = 0.3
         point = np.array([xy[0], xy[1], z])
-        normal = _normal_at(pts, body.seen, xy, cfg.height_radius_m * 2)
+        normal = _normal_at(skin_pts, xy, cfg.height_radius_m * 2)
         d2 = body.axis if a.sweep == "along" else body.right
         sweep = np.array([d2[0], d2[1], 0.0])
         ends = []
         for sign in (-1.0, 1.0):
             exy = xy + sign * 0.5 * a.sweep_length_m * sweep[:2]
-            ez, _ = _skin_height(pts, body.seen, exy, cfg.height_radius_m)
+            ez, _ = _skin_height(skin_pts, exy, cfg.height_radius_m)
             ends.append(np.array([exy[0], exy[1], ez if math.isfinite(ez) else z]))
         out[key] = OrganLocalisation(
             organ=key, skin_point=point, normal=normal, sweep_direction=sweep,
@@ -413,9 +411,8 @@ def localise_organs(
     return out
 
 
-def _normal_at(points: np.ndarray, mask: np.ndarray, xy: np.ndarray, radius: float) -> np.ndarray:
-    """Outward skin normal near ``xy``: plane fit (least squares z = ax + by + c) to the seen skin."""
-    p = points[mask].astype(np.float64)
+def _normal_at(p: np.ndarray, xy: np.ndarray, radius: float) -> np.ndarray:
+    """Outward skin normal near ``xy``: plane fit (least squares z = ax + by + c) to the seen skin ``p``."""
     near = p[np.sum((p[:, :2] - xy) ** 2, axis=1) <= radius**2]
     if len(near) < 10:
         return np.array([0.0, 0.0, 1.0])
