@@ -106,6 +106,7 @@ def bench_redis(
             if k >= warmup:
                 samples.append((t1 - t0) * 1000)
         poll = bench_control_poll(client, names.control, robot_id="bench")
+        cycle = bench_guard_cycle(client, config)
     finally:
         stop()
         keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
@@ -113,7 +114,7 @@ def bench_redis(
             client.delete(*keys)
         client.close()
     return {"n": len(samples), "round_trip_ms": _percentiles(samples),
-            "mean_ms": round(statistics.fmean(samples), 4), "control_poll_ms": poll,
+            "mean_ms": round(statistics.fmean(samples), 4), "control_poll_ms": poll, "guard_cycle_ms": cycle,
             "agent": "thread" if in_process else "process"}
 
 
@@ -171,3 +172,37 @@ def bench_control_poll(client: redis.Redis, stream: str, *, robot_id: str, n: in
         inbox.poll()
         times.append((time.perf_counter() - t0) * 1000)
     return _percentiles(times)
+
+
+def bench_guard_cycle(client: redis.Redis, config: DaemonConfig, n: int = 2000) -> dict[str, float]:
+    """Whole cost of ``ControlGuard.on_cycle`` as a motion loop pays it every cycle: the control poll plus
+    the telemetry buffering and its ~0.1 s XADDs (amortised). ``share_of_2ms_cycle`` is the mean over a
+    500 Hz cycle's budget. Cycles are 1 ms apart (a loop that sleeps to keep real time), so each poll pays
+    the wake-up of an idle Redis and socket, which back-to-back polling (``control_poll_ms``) does not."""
+    import numpy as np
+
+    from robot_agent.control.cycle import CycleSample
+    from robot_agent.daemon.control_inbox import ControlGuard
+    from robot_agent.daemon.publisher import LinkState, TelemetryPublisher
+
+    names, link = config.names, LinkState()
+    telemetry = TelemetryPublisher(client, robot_id=config.robot_id, stream=names.telemetry,
+                                   maxlen=config.maxlen.telemetry, flush_s=config.telemetry_flush_s, link=link)
+    inbox = ControlInbox(client, stream=names.control, robot_id=config.robot_id, count=config.control_read_count)
+    inbox.start_at_latest()
+    guard = ControlGuard(inbox, link=link, telemetry=telemetry)
+    z3, z6 = np.zeros(3), np.zeros(6)
+    pose = np.array([0.4, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0])
+    times: list[float] = []
+    for k in range(n):
+        sample = CycleSample(t=k * 0.002, q=z6, dq=z6, tcp_pose=pose, tcp_velocity=z3, wrench_probe=z6,
+                             contact_force_n=0.0, setpoint_n=5.0, in_contact=False)
+        t0 = time.perf_counter()
+        guard.on_cycle(sample)
+        times.append((time.perf_counter() - t0) * 1000)
+        time.sleep(0.001)  # let wall time pass so telemetry flushes at its real period
+    telemetry.flush()
+    out = _percentiles(times)
+    out["mean"] = round(statistics.fmean(times), 4)
+    out["share_of_2ms_cycle"] = round(statistics.fmean(times) / 2.0, 4)
+    return out

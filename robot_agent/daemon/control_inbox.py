@@ -6,9 +6,10 @@ cost is one loopback round trip per poll (~0.05-0.1 ms, see ``bench_control_poll
 a 2 ms cycle at 500 Hz. Where that is too much, ``control_poll_interval_s`` polls every few ms instead;
 the guarantee is then "within one cycle of the poll that reads it", and the poll spacing bounds the rest.
 
-Consumer groups are not used here on purpose: control is a broadcast of the operator's intent, only the
-latest matters, and an agent that starts must not replay yesterday's interrupts. The inbox therefore
-starts at the stream's latest id at agent start and remembers the last id it read.
+Consumer groups are not used here on purpose: control is the operator's live intent, there is nothing to
+acknowledge or redeliver, and an agent that starts must not replay yesterday's interrupts. The inbox
+therefore starts at the stream's latest id at agent start, remembers the last id it read (also across a
+reconnect, so an e-stop sent during an outage is still seen), and applies entries in stream order.
 """
 
 from __future__ import annotations

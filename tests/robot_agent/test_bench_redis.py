@@ -27,6 +27,7 @@ def test_bench_redis_measures_2000_round_trips_and_cleans_up(redis_client: redis
     # because a shared CI machine's scheduler decides the tail.
     assert rt["p50"] < 20, result
     assert result["control_poll_ms"]["p50"] < 5, result
+    assert 0 < result["guard_cycle_ms"]["mean"] < 2, result  # the per-cycle overhead fits a 500 Hz cycle
     assert set(redis_client.scan_iter(match="uspilot-bench-*", count=1000)) <= before  # nothing left behind
 
 
