@@ -124,6 +124,11 @@ class UltrasoundFrame:
     #: Pixels whose echoes come from coupled tissue (not air, not shadow, not an uncoupled line); all
     #: False without contact.
     imaged_mask: np.ndarray
+    #: The probe tip pose the frame was formed at (patient frame) and the convex face's radius, so
+    #: beam directions can be recovered (Doppler) without the simulator.
+    probe_position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    probe_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    convex_radius_mm: float = 50.0
     #: Computes (masks, points) on demand: streaming at 10 Hz never needs the truth, scoring does.
     _truth: Callable[[], tuple[dict[str, np.ndarray], np.ndarray]] | None = field(default=None, repr=False)
     _cache: tuple[dict[str, np.ndarray], np.ndarray] | None = field(default=None, repr=False)
@@ -162,6 +167,17 @@ class UltrasoundFrame:
         """Truth mask of what the image can show of the organ: its pixels that carry echoes. This is what
         segmentation is scored against (nothing at all without contact)."""
         return self.mask(key) & self.imaged_mask
+
+    def beam_directions(self) -> np.ndarray:
+        """Unit beam direction (patient frame, into the body) through every pixel, (N, N, 3)."""
+        rot = self.probe_rotation
+        h, w = self.image.shape
+        if self.probe == "linear":
+            return np.broadcast_to(rot[:, 2], (h, w, 3))
+        lat = (np.arange(w) + 0.5) * self.spacing_mm + self.origin_mm[0]
+        dep = (np.arange(h) + 0.5) * self.spacing_mm + self.origin_mm[1]
+        th = np.arctan2(lat[None, :], dep[:, None] + self.convex_radius_mm)
+        return np.sin(th)[..., None] * rot[:, 0] + np.cos(th)[..., None] * rot[:, 2]
 
     def row_depth_mm(self, row: float) -> float:
         return (row + 0.5) * self.spacing_mm + self.origin_mm[1]
@@ -507,6 +523,7 @@ class UltrasoundSimulator:
             image=image, spacing_mm=g.spacing_mm, origin_mm=g.origin_mm, probe=probe, depth_cm=depth_cm,
             gain_db=gain_db, force_n=float(force_n), contact=bool(contact),
             quality=contact_quality(force_n, contact, c), fov_mask=g.fov, imaged_mask=imaged,
+            probe_position=pos, probe_rotation=rot, convex_radius_mm=c.convex_radius_mm,
             _truth=lambda: self._truth(g, pos, rot, eff_force, reach),
         )
 

@@ -154,3 +154,64 @@ def test_a_frame_is_fast_enough_for_10_hz(sim: UltrasoundSimulator) -> None:
         times.append(time.perf_counter() - t0)
     # ~7 ms on the 2-core dev box; the bound leaves room for a loaded CI runner.
     assert float(np.median(times)) < 0.040
+
+
+# ------------------------------------------------------------------------------------------------ Doppler
+
+
+def _tilted(rot: np.ndarray, deg: float) -> np.ndarray:
+    """Heel-toe tilt: rotate the probe about its array (x) axis, so the beam leans along the sweep."""
+    a = math.radians(deg)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(a), -math.sin(a)], [0.0, math.sin(a), math.cos(a)]])
+    return rot @ rx
+
+
+def test_doppler_needs_an_angle_and_reads_the_waveform(sim: UltrasoundSimulator) -> None:
+    from robot_agent.perception.doppler import DopplerConfig, DopplerSimulator
+
+    cfg = DopplerConfig()
+    dop = DopplerSimulator(cfg)
+    o = anatomy.organ("carotid_artery")
+    pos, rot = probe_pose_on_skin(o.center[0], o.center[1], o.sweep_axis)
+    systole = 0.12 / (cfg.heart_rate_bpm / 60.0)
+    flat = dop.scan(sim.frame(pos, rot, probe="linear", depth_cm=4.0), o, "pulsed_wave", t=systole)
+    assert flat.insonation_deg == pytest.approx(90.0, abs=1.0) and flat.warnings  # perpendicular: no Doppler
+    assert flat.measurements["peak_systolic_m_s"] < 0.1
+
+    frame = sim.frame(pos, _tilted(rot, 25.0), probe="linear", depth_cm=4.0)
+    pw = dop.scan(frame, o, "pulsed_wave", t=systole)
+    assert pw.insonation_deg == pytest.approx(65.0, abs=1.0) and not pw.warnings
+    # Angle-corrected calipers on the spectrum recover the configured waveform.
+    assert pw.measurements["peak_systolic_m_s"] == pytest.approx(cfg.peak_systolic_m_s[o.name], rel=0.08)
+    assert pw.measurements["end_diastolic_m_s"] == pytest.approx(cfg.end_diastolic_m_s[o.name], abs=0.05)
+    assert 0.55 < pw.measurements["resistive_index"] < 0.85
+    assert pw.spectrum is not None and pw.spectrum.shape == cfg.spectrum_size
+
+    color = dop.scan(frame, o, "color", t=systole)
+    lumen = frame.visible_mask(o.key)
+    v = color.velocity_map[lumen]
+    # Laminar flow: fastest on the centre line, and only inside the lumen.
+    assert np.isnan(color.velocity_map[~lumen]).all()
+    assert np.nanmax(np.abs(v)) > 0.3
+    assert (color.image[lumen] != cv2.cvtColor(frame.image, cv2.COLOR_GRAY2BGR)[lumen]).any(axis=-1).mean() > 0.5
+    # The femoral artery carries blood the other way (to the legs): the opposite colour at the same tilt.
+    fem = anatomy.organ("femoral_artery")
+    fpos, frot = probe_pose_on_skin(fem.center[0], fem.center[1], fem.sweep_axis)
+    fcol = dop.scan(sim.frame(fpos, _tilted(frot, 25.0), probe="linear", depth_cm=4.0), fem, "color", t=systole)
+    assert np.sign(np.nanmedian(fcol.velocity_map)) == -np.sign(np.nanmedian(v))
+
+
+def test_doppler_of_still_fluid_and_parenchyma(sim: UltrasoundSimulator) -> None:
+    from robot_agent.perception.doppler import DopplerSimulator
+
+    dop = DopplerSimulator()
+    bladder = dop.scan(organ_frame(sim, anatomy.organ("bladder")), anatomy.organ("bladder"), "color")
+    assert np.isnan(bladder.velocity_map).all() and any("no flow" in w for w in bladder.warnings)
+    k = anatomy.organ("kidney")
+    frame = organ_frame(sim, k)
+    power = dop.scan(frame, k, "power")
+    shown = np.isfinite(power.velocity_map)
+    inside = frame.visible_mask(k.key)
+    assert not shown[~inside].any()
+    assert 0.1 < shown[inside].mean() < 0.9  # sparse small vessels in the parenchyma
+    assert np.nanmax(np.abs(power.velocity_map)) < 0.5  # and slow
