@@ -20,13 +20,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import cv2
 import numpy as np
 from pydantic import BaseModel
 
 from robot_agent.sim.anatomy import ORGANS, SOFT_TISSUE_ECHOGENICITY
+
+if TYPE_CHECKING:  # the segmenter works on any grey image; frames are only a convenience
+    from robot_agent.sim.ultrasound import UltrasoundFrame
 
 Metric = Literal["size", "volume", "diameter", "wall_thickness", "intima_media_thickness"]
 
@@ -291,17 +294,16 @@ def segment(
     return Segmentation(organ, mask, True, conf, (cy, cx), area)
 
 
-def segment_frame(frame: object, organ: str, config: SegmentationConfig | None = None,
+def segment_frame(frame: UltrasoundFrame, organ: str, config: SegmentationConfig | None = None,
                   expected_depth_mm: float | None = None) -> Segmentation:
-    """Segment a :class:`robot_agent.sim.ultrasound.UltrasoundFrame` (uses its image, fan and geometry)."""
-    image = frame.image  # type: ignore[attr-defined]
-    fov = frame.fov_mask  # type: ignore[attr-defined]
+    """Segment an :class:`~robot_agent.sim.ultrasound.UltrasoundFrame` (its image, fan and geometry):
+    the organ is expected on the probe's centre line, at ``expected_depth_mm`` when given."""
     depth_px = None
     if expected_depth_mm is not None:
-        depth_px = (expected_depth_mm - frame.origin_mm[1]) / frame.spacing_mm - 0.5  # type: ignore[attr-defined]
-    col_px = (0.0 - frame.origin_mm[0]) / frame.spacing_mm - 0.5  # type: ignore[attr-defined]
-    return segment(image, organ, fov_mask=fov, expected_depth_px=depth_px, expected_col_px=col_px,
-                   config=config)
+        depth_px = (expected_depth_mm - frame.origin_mm[1]) / frame.spacing_mm - 0.5
+    col_px = (0.0 - frame.origin_mm[0]) / frame.spacing_mm - 0.5
+    return segment(frame.image, organ, fov_mask=frame.fov_mask, expected_depth_px=depth_px,
+                   expected_col_px=col_px, config=config)
 
 
 def dice(a: np.ndarray, b: np.ndarray) -> float:

@@ -527,6 +527,13 @@ class UltrasoundSimulator:
             _truth=lambda: self._truth(g, pos, rot, eff_force, reach),
         )
 
+    def frame_at_world(self, position_world: np.ndarray, rotation_world: np.ndarray,
+                       patient_origin_world: np.ndarray, **kwargs: object) -> UltrasoundFrame:
+        """:meth:`frame` for a probe pose in the world frame (the MuJoCo cell's), given where the patient
+        frame's origin (the table-top centre) lies in it; the frames differ by a translation only."""
+        pos = np.asarray(position_world, float) - np.asarray(patient_origin_world, float)
+        return self.frame(pos, rotation_world, **kwargs)  # type: ignore[arg-type]
+
     def _echo_image(
         self, g: _Geometry, pos: np.ndarray, rot: np.ndarray, probe: ProbeKind, depth_mm: float,
         force_n: float, reach: float,

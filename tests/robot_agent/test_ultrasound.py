@@ -215,3 +215,12 @@ def test_doppler_of_still_fluid_and_parenchyma(sim: UltrasoundSimulator) -> None
     assert not shown[~inside].any()
     assert 0.1 < shown[inside].mean() < 0.9  # sparse small vessels in the parenchyma
     assert np.nanmax(np.abs(power.velocity_map)) < 0.5  # and slow
+
+
+def test_world_frame_pose_is_the_patient_pose_shifted() -> None:
+    o = anatomy.organ("gallbladder")
+    pos, rot = probe_pose_on_skin(o.center[0], o.center[1], o.sweep_axis)
+    origin = np.array([0.0, 0.0, 0.75])
+    a = UltrasoundSimulator(UltrasoundConfig(seed=5)).frame(pos, rot, depth_cm=12.0)
+    b = UltrasoundSimulator(UltrasoundConfig(seed=5)).frame_at_world(pos + origin, rot, origin, depth_cm=12.0)
+    assert np.array_equal(a.image, b.image) and a.mask(o.key).sum() == b.mask(o.key).sum() > 0
