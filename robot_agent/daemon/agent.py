@@ -307,6 +307,11 @@ class Agent:
             raise EnvelopeError(f"command for robot {env.robot_id!r}, this is {self.config.robot_id!r}")
         if env.plan.intent != "robot":
             raise EnvelopeError(f"plan intent is {env.plan.intent!r}, not 'robot'")
+        max_age = self.config.max_command_age_s
+        if max_age is not None:
+            age = time.time() - env.sent_at.timestamp()
+            if age > max_age:
+                raise EnvelopeError(f"command is stale: sent {age:.0f}s ago, over the {max_age:.0f}s limit")
         ensure_valid(env.plan, self.graph)
         return env
 

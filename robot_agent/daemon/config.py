@@ -56,6 +56,10 @@ class DaemonConfig(BaseModel):
     maxlen: StreamLimits = Field(default_factory=StreamLimits)
     reconnect_initial_s: float = Field(default=0.05, gt=0)
     reconnect_max_s: float = Field(default=5.0, gt=0)
+    #: Commands whose ``sent_at`` is older than this are rejected, never run: a plan queued while the agent
+    #: was down must not move the arm an hour later (the patient may have gone). None disables the check;
+    #: it assumes server and robot PC clocks are NTP-synchronised to well within this margin.
+    max_command_age_s: float | None = Field(default=600.0, gt=0)
     #: How long a held plan (interrupt between steps) waits between control polls.
     hold_poll_s: float = Field(default=0.002, gt=0)
 

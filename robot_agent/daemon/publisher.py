@@ -219,11 +219,15 @@ class FramePublisher:
         last = self._last.get(source)
         if (last is not None and now - last < self._min_interval_s) or self._link.lost:
             return False
-        env = FrameEnvelope(
-            robot_id=self._robot_id, frame_id=frame_id, source=source, t=t, encoding=encoding, width=width,
-            height=height, data_b64=base64.b64encode(data).decode("ascii"), plan_id=self.plan_id,
-            step_index=self.step_index,
-        )
+        try:
+            env = FrameEnvelope(
+                robot_id=self._robot_id, frame_id=frame_id, source=source, t=t, encoding=encoding, width=width,
+                height=height, data_b64=base64.b64encode(data).decode("ascii"), plan_id=self.plan_id,
+                step_index=self.step_index,
+            )
+        except ValueError as exc:  # a bad frame is dropped, it must not fail the scan that produced it
+            log.warning("frame %s dropped: %s", frame_id, exc)
+            return False
         try:
             self._r.xadd(self._stream, encode_entry(env), maxlen=self._maxlen, approximate=True)
         except redis.RedisError as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import time
+from datetime import UTC, datetime, timedelta
 
 import pytest
 import redis
@@ -109,7 +110,7 @@ def _command_body(names: StreamNames, plan_steps: list[dict], edges: list[tuple[
 @pytest.mark.parametrize(
     "case",
     ["bad_json", "unknown_kind", "wrong_version", "unknown_api", "bad_edge", "bad_args", "other_robot",
-     "missing_fields", "control_on_command_stream"],
+     "missing_fields", "control_on_command_stream", "stale", "qa_plan"],
 )
 def test_malformed_entries_are_rejected_audited_acked_and_never_run(
     case: str, redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
@@ -126,6 +127,10 @@ def test_malformed_entries_are_rejected_audited_acked_and_never_run(
         "bad_args": _raw(body=_command_body(names, CHAIN[:2]).replace('"supine"', '"upside_down"')),
         "other_robot": _raw(body=good.replace(names.robot_id, "robot-9")),
         "missing_fields": {"kind": "command"},
+        "stale": _raw(body=CommandEnvelope(robot_id=names.robot_id, idempotency_key="bad", plan=make_plan(CHAIN[:1]),
+                                           sent_at=datetime.now(UTC) - timedelta(hours=2)).model_dump_json()),
+        "qa_plan": _raw(body=CommandEnvelope(robot_id=names.robot_id, idempotency_key="bad", plan=make_plan(
+            CHAIN[:1]).model_copy(update={"intent": "qa"})).model_dump_json()),
         "control_on_command_stream": _raw(kind="control", body=json.dumps(
             {"kind": "control", "robot_id": names.robot_id, "action": "interrupt"})),
     }[case]
@@ -144,12 +149,15 @@ def test_malformed_entries_are_rejected_audited_acked_and_never_run(
         assert audits[0][b"orig_body"] == fields["body"].encode()
     assert _pending(redis_client, names) == 0
     rejected = [e for e in events(redis_client, names) if e.status == "rejected"]
-    if case in ("unknown_api", "bad_edge", "bad_args", "other_robot", "unknown_kind", "wrong_version"):
+    if case in ("unknown_api", "bad_edge", "bad_args", "other_robot", "unknown_kind", "wrong_version", "stale",
+                "qa_plan"):
         # the plan id is readable, so the server hears about it
         assert rejected and {e.idempotency_key for e in rejected} == {"bad"}
         assert all(e.status == "rejected" for e in events(redis_client, names, "bad"))
     if case == "bad_edge":
         assert "may not directly follow" in rejected[0].detail
+    if case == "stale":
+        assert "stale" in rejected[0].detail
 
 
 def test_duplicate_idempotency_key_is_acked_and_not_re_executed(
@@ -391,6 +399,9 @@ def test_frames_are_rate_limited_per_source(redis_client: redis.Redis, stream_na
         sent.append(pub.publish_frame(frame_id=f"u{k}", source="ultrasound", **kw))
     assert sum(sent) == 3  # ~10 Hz
     assert pub.publish_frame(frame_id="c0", source="camera_rgb", **kw)  # another source has its own budget
+    assert redis_client.xlen(stream_names.frames) == 4
+    now[0] = 10.0
+    assert pub.publish_frame(frame_id="bad", source="camera_depth", **{**kw, "t": -1.0}) is False  # dropped
     assert redis_client.xlen(stream_names.frames) == 4
 
 
