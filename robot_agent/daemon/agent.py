@@ -299,7 +299,9 @@ class Agent:
         self.events.audit("estop_reset", reason=reason)
 
     # ------------------------------------------------------------------ entries
-    def _decode_command(self, fields: dict[bytes, bytes]) -> CommandEnvelope:
+    def _decode_command(self, fields: dict[bytes, bytes], *, check_age: bool = True) -> CommandEnvelope:
+        """Decode and re-validate; ``check_age=False`` in recovery, where an old entry may have been half
+        run and must be reported interrupted, not rejected."""
         env = decode_entry(fields)
         if not isinstance(env, CommandEnvelope):
             raise EnvelopeError(f"a {env.kind!r} entry on the command stream")
@@ -308,7 +310,7 @@ class Agent:
         if env.plan.intent != "robot":
             raise EnvelopeError(f"plan intent is {env.plan.intent!r}, not 'robot'")
         max_age = self.config.max_command_age_s
-        if max_age is not None:
+        if max_age is not None and check_age:
             age = time.time() - env.sent_at.timestamp()
             if age > max_age:
                 raise EnvelopeError(f"command is stale: sent {age:.0f}s ago, over the {max_age:.0f}s limit")
@@ -518,7 +520,7 @@ class Agent:
                 self.consumer.ack(entry_id)
                 continue
             try:
-                env = self._decode_command(fields)
+                env = self._decode_command(fields, check_age=False)
             except (EnvelopeError, PlanValidationError) as exc:
                 self._reject_entry(entry_id, fields, str(exc))
                 continue

@@ -126,6 +126,21 @@ def test_dead_consumers_stale_command_is_claimed_and_reported(
     assert int(redis_client.xpending(names.commands, cfg.group)["pending"]) == 0
 
 
+def test_an_old_half_run_command_is_reported_interrupted_not_rejected(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
+) -> None:
+    names = stream_names
+    cfg = agent_config(names, redis_url, max_command_age_s=1.0)
+    redis_client.xgroup_create(names.commands, cfg.group, id="$", mkstream=True)
+    send_command(redis_client, names, make_plan(CHAIN[:2]), "old")
+    redis_client.xreadgroup(cfg.group, cfg.consumer, {names.commands: ">"}, count=1)  # "our" crashed delivery
+    redis_client.hset(names.done, "old:0", "{}")
+    time.sleep(1.2)  # now older than max_command_age_s
+    with running_agent(cfg, FakeRunner(cycles=1)):
+        wait_for(lambda: _outcome(redis_client, names, "old"), what="recovered")
+    assert statuses(events(redis_client, names, "old")) == [(1, "interrupted")]
+
+
 def test_fresh_stale_entry_of_a_live_consumer_is_left_alone(
     redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
 ) -> None:
