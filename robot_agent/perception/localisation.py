@@ -55,7 +55,7 @@ class LocalisationConfig(BaseModel):
     min_piece_fraction: float = 0.03
     #: Ring around the body (pixels) whose median height is the table top.
     table_ring_px: int = 12
-    close_px: int = 7
+    open_px: int = 7
     #: Width-profile slice along the body axis, and the gap across a slice that separates two runs.
     slice_m: float = 0.01
     run_gap_m: float = 0.012
@@ -126,6 +126,14 @@ class CameraModel:
         f = (height / 2.0) / math.tan(math.radians(fovy_deg) / 2.0)
         return cls(width, height, f, f, width / 2.0, height / 2.0, np.asarray(rotation, float).reshape(3, 3),
                    np.asarray(position, float).reshape(3))
+
+    @classmethod
+    def from_intrinsics(cls, k: np.ndarray, width: int, height: int, rotation: np.ndarray,
+                        position: np.ndarray) -> CameraModel:
+        """From a 3x3 intrinsic matrix (pixels) and the camera-to-world pose (MuJoCo convention)."""
+        k = np.asarray(k, float)
+        return cls(width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]),
+                   np.asarray(rotation, float).reshape(3, 3), np.asarray(position, float).reshape(3))
 
     @classmethod
     def from_mujoco(cls, model: object, data: object, camera: str, width: int, height: int) -> CameraModel:
@@ -277,11 +285,11 @@ def find_body(rgb: np.ndarray, depth: np.ndarray, camera: CameraModel,
     if int(seen.sum()) < cfg.min_body_pixels:
         raise PatientNotFoundError(
             f"no patient on the table: {int(seen.sum())} skin pixels stand above the table top at {table_z:.3f} m")
-    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.close_px,) * 2)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.open_px,) * 2)
     seen = cv2.morphologyEx(seen.astype(np.uint8), cv2.MORPH_OPEN, k).astype(bool)
     # The silhouette: specular highlights and anything lying on the body (the probe, the arm's shadow)
     # leave holes in the skin colour; fill the holes enclosed by skin.
-    body = _fill_holes(cv2.morphologyEx(seen.astype(np.uint8), cv2.MORPH_CLOSE, k).astype(bool))
+    body = _fill_holes(seen)
 
     xy = pts[..., :2][body].astype(np.float64)
     mean = xy.mean(axis=0)

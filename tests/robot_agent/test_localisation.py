@@ -34,7 +34,7 @@ MAX_ERROR_M = 0.02
 _SKIN_HOME: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _make_renderer(model: mujoco.MjModel) -> mujoco.Renderer:
+def _make_renderer(model: mujoco.MjModel, width: int = W, height: int = H) -> mujoco.Renderer:
     """An offscreen renderer; headless even when mujoco was imported (by another test) without MUJOCO_GL,
     where it would pick GLFW and abort the process for want of a display."""
     from mujoco.rendering.classic import gl_context
@@ -44,7 +44,7 @@ def _make_renderer(model: mujoco.MjModel) -> mujoco.Renderer:
         from mujoco import egl
 
         gl_context.GLContext = egl.GLContext
-    return mujoco.Renderer(model, H, W)
+    return mujoco.Renderer(model, height, width)
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +57,7 @@ def cell() -> Iterator[tuple[SimWorld, mujoco.Renderer]]:
 
 
 def _render(world: SimWorld, renderer: mujoco.Renderer) -> tuple[np.ndarray, np.ndarray, CameraModel]:
+    h, w = renderer.height, renderer.width
     mujoco.mj_forward(world.model, world.data)
     renderer.update_scene(world.data, camera=CAMERA_NAME)
     rgb = renderer.render().copy()
@@ -64,7 +65,7 @@ def _render(world: SimWorld, renderer: mujoco.Renderer) -> tuple[np.ndarray, np.
     renderer.update_scene(world.data, camera=CAMERA_NAME)
     depth = renderer.render().copy()
     renderer.disable_depth_rendering()
-    return rgb, depth, CameraModel.from_mujoco(world.model, world.data, CAMERA_NAME, W, H)
+    return rgb, depth, CameraModel.from_mujoco(world.model, world.data, CAMERA_NAME, w, h)
 
 
 def _place_patient(world: SimWorld, dx: float, dy: float, yaw_deg: float) -> Callable[[np.ndarray], np.ndarray]:
@@ -146,3 +147,23 @@ def test_no_patient_on_the_table_is_a_clear_error(cell: tuple[SimWorld, mujoco.R
         for gid, p in saved.items():
             m.geom_pos[gid] = p
         mujoco.mj_forward(m, world.data)
+
+
+def test_low_resolution_camera_and_intrinsics_matrix(cell: tuple[SimWorld, mujoco.Renderer]) -> None:
+    """At 424 x 240 (a quarter of the pixels, the 2 cm gap between the thighs ~2 px) it still works,
+    and a camera given by its intrinsic matrix deprojects the same as one given by its field of view."""
+    world, _ = cell
+    small = _make_renderer(world.model, 424, 240)
+    to_world = _place_patient(world, 0.03, -0.02, 5.0)
+    try:
+        rgb, depth, cam = _render(world, small)
+    finally:
+        _place_patient(world, 0.0, 0.0, 0.0)
+        small.close()
+    k = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
+    cam_k = CameraModel.from_intrinsics(k, 424, 240, cam.rotation, cam.position)
+    assert np.allclose(cam_k.deproject(depth), cam.deproject(depth))
+    locs = localise_organs(rgb, depth, cam_k)
+    worst = max(float(np.linalg.norm(locs[o.key].skin_point[:2] - to_world(np.array(o.center))[:2]))
+                for o in anatomy.ORGANS)
+    assert worst <= MAX_ERROR_M
