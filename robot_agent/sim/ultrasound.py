@@ -527,6 +527,10 @@ class UltrasoundSimulator:
             _truth=lambda: self._truth(g, pos, rot, eff_force, reach),
         )
 
+    def jpeg(self, frame: UltrasoundFrame) -> bytes:
+        """The frame's image as JPEG at the configured streaming quality."""
+        return encode_jpeg(frame.image, self.config.jpeg_quality)
+
     def frame_at_world(self, position_world: np.ndarray, rotation_world: np.ndarray,
                        patient_origin_world: np.ndarray, **kwargs: object) -> UltrasoundFrame:
         """:meth:`frame` for a probe pose in the world frame (the MuJoCo cell's), given where the patient

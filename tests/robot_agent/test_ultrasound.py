@@ -140,6 +140,7 @@ def test_frames_are_seeded_and_jpeg_encodes(sim: UltrasoundSimulator) -> None:
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     data = encode_jpeg(a, quality=80)
     assert data[:2] == b"\xff\xd8" and len(data) < a.size
+    assert UltrasoundSimulator(UltrasoundConfig(jpeg_quality=30)).jpeg(organ_frame(sim, o))[:2] == b"\xff\xd8"
     back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
     assert back.shape == a.shape and np.abs(back.astype(int) - a).mean() < 12
 
