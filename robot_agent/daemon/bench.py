@@ -73,6 +73,7 @@ def bench_redis(
     warmup: int = 50,
     timeout_s: float = 5.0,
     in_process: bool = False,
+    cycles: int = 2000,
 ) -> dict[str, Any]:
     """Round-trip latency of ``n`` commands (after ``warmup`` untimed ones), in milliseconds.
 
@@ -106,7 +107,7 @@ def bench_redis(
             if k >= warmup:
                 samples.append((t1 - t0) * 1000)
         poll = bench_control_poll(client, names.control, robot_id="bench")
-        cycle = bench_guard_cycle(client, config)
+        cycle = bench_guard_cycle(client, config, n=cycles)
     finally:
         stop()
         keys = list(client.scan_iter(match=f"{prefix}:*", count=500))

@@ -32,6 +32,6 @@ def test_bench_redis_measures_2000_round_trips_and_cleans_up(redis_client: redis
 
 
 def test_bench_redis_in_process_agent(redis_url: str) -> None:
-    result = bench_redis(50, redis_url=redis_url, warmup=5, in_process=True)
+    result = bench_redis(50, redis_url=redis_url, warmup=5, in_process=True, cycles=100)
     assert result["n"] == 50 and result["agent"] == "thread"
     assert result["round_trip_ms"]["p50"] < 20, result
