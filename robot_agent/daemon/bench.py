@@ -78,8 +78,10 @@ def bench_redis(
     """Round-trip latency of ``n`` commands (after ``warmup`` untimed ones), in milliseconds.
 
     The agent runs in a child process by default (as on the robot PC, its own interpreter, so client and
-    agent do not share a GIL); ``in_process=True`` runs it on a thread instead. Runs under a fresh key prefix and deletes every key it made. Returns
-    ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms": {...}}``.
+    agent do not share a GIL); ``in_process=True`` runs it on a thread instead. ``cycles`` sets how many
+    guard cycles ``guard_cycle_ms`` times (1 ms apart). Runs under a fresh key prefix and deletes every key
+    it made. Returns ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms",
+    "guard_cycle_ms", "agent"}`` (percentiles by the inclusive method).
     """
     if n < 2:
         raise ValueError("bench_redis needs n >= 2 for percentiles")
