@@ -1,0 +1,149 @@
+"""Skills on the ultrasound image: segment, freeze, measure, Doppler, save.
+
+They work on the live frame of the probe resting at the best view (``execute_robot`` leaves it there in
+contact). Segmentation is classical OpenCV on the image alone; the simulator's truth mask is used only to
+score it (Dice, reported with the result) and to report the measurement error.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from robot_agent.perception.doppler import DopplerSimulator
+from robot_agent.perception.segmentation import dice, measure, segment_frame
+from robot_agent.sim import anatomy
+from robot_agent.sim.ultrasound import UltrasoundFrame
+from robot_agent.skills.context import SkillContext, SkillError
+from robot_agent.skills.scanning import require_target
+from robot_agent.skills.state import KeyFrame
+
+#: Doppler is acquired over about one cardiac cycle.
+DOPPLER_ACQUIRE_S = 1.0
+
+
+def _live_frame(ctx: SkillContext, api: str) -> UltrasoundFrame:
+    """A fresh frame from the probe as it rests now; refuses when there is no image to work on."""
+    if not ctx.world.in_contact():
+        raise SkillError(f"{api}: the probe is not on the skin, so there is no image (execute_robot first)")
+    return ctx.imaging.capture(ctx.world)
+
+
+def _keep(ctx: SkillContext, frame: UltrasoundFrame, organ_dice: float | None = None) -> KeyFrame:
+    key = KeyFrame(frame_id=ctx.imaging.latest_id or f"{ctx.plan_id}-us", t=ctx.world.time, image=frame.image,
+                   organ_dice=organ_dice, contact_force_n=frame.force_n)
+    ctx.state.key_frames.append(key)
+    del ctx.state.key_frames[: -ctx.settings.exam.max_key_frames]
+    return key
+
+
+def segment_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    organ = anatomy.organ(str(args["organ"]))
+    frame = _live_frame(ctx, "segment_organ")
+    seg = segment_frame(frame, organ.name)
+    truth = frame.visible_mask(organ.key)
+    score = dice(seg.mask, truth)
+    if not seg.found:
+        raise SkillError(f"segment_organ: the {organ.name} is not visible in the current image ({seg.reason})")
+    key = _keep(ctx, frame, score)
+    ctx.state.segmentation = {"organ": organ.name, "organ_key": organ.key, "mask": seg.mask, "frame": frame,
+                              "frame_id": key.frame_id, "dice": score}
+    return {"organ": organ.key, "dice": round(score, 4), "area_mm2": round(seg.area_px * frame.spacing_mm**2, 1),
+            "confidence": round(float(seg.confidence), 3), "frame_id": key.frame_id}
+
+
+def freeze_image(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    frame = _live_frame(ctx, "freeze_image")
+    key = _keep(ctx, frame)
+    ctx.state.frozen = key
+    ctx.state.frozen_frame = frame
+    return {"frame_id": key.frame_id, "image_quality": round(float(frame.quality), 3)}
+
+
+def measure_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Measure on the frozen frame if there is one, else on the segmented one, else on a fresh frame."""
+    organ = anatomy.organ(str(args["organ"]))
+    metric = str(args["metric"])
+    seg_state = ctx.state.segmentation
+    frame: UltrasoundFrame | None = ctx.state.frozen_frame
+    mask = None
+    if seg_state is not None and seg_state["organ"] == organ.name and (frame is None or frame is seg_state["frame"]):
+        frame, mask = seg_state["frame"], seg_state["mask"]
+    if frame is None:
+        frame = _live_frame(ctx, "measure_organ")
+    if mask is None:
+        seg = segment_frame(frame, organ.name)
+        if not seg.found:
+            raise SkillError(f"measure_organ: the {organ.name} is not visible in the image to measure")
+        mask = seg.mask
+    try:
+        m = measure(mask, frame.spacing_mm, metric, image=frame.image)  # type: ignore[arg-type]
+        truth_mask = frame.visible_mask(organ.key)
+        truth = measure(truth_mask, frame.spacing_mm, metric, image=frame.image) if truth_mask.any() else None  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise SkillError(f"measure_organ: {exc}") from None
+    ctx.state.measurements[f"{organ.name}.{metric}_{m.unit}"] = round(m.value, 2)
+    out = {"organ": organ.key, "metric": metric, "value": round(m.value, 2), "unit": m.unit}
+    if truth is not None:
+        out["truth_value"] = round(truth.value, 2)
+        out["error"] = round(m.value - truth.value, 2)
+    return out
+
+
+def doppler_scan(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Image the flow: vessels are viewed along their course (flow across the beam shows no Doppler)."""
+    organ = anatomy.organ(str(args["organ"]))
+    mode = str(args.get("mode", "color"))
+    if not ctx.world.in_contact():
+        raise SkillError("doppler_scan: the probe is not on the skin (execute_robot first)")
+    if organ.vessel:
+        target = require_target(ctx, "doppler_scan")
+        i = target.view_index
+        p, n = target.path_points[i], target.path_normals[i]
+        along = target.path_points[-1] - target.path_points[0]
+        # Turn the array along the vessel: lift, re-orient above the same point, descend again.
+        ctx.moved(ctx.motion.approach(p, n, along / np.linalg.norm(along)))
+    ctx.moved(ctx.motion.hold(DOPPLER_ACQUIRE_S))
+    frame = _live_frame(ctx, "doppler_scan")
+    result = DopplerSimulator().scan(frame, organ, mode, t=ctx.world.time)  # type: ignore[arg-type]
+    key = _keep(ctx, frame)
+    ctx.state.doppler = {"organ": organ.key, "mode": mode, "measurements": dict(result.measurements),
+                         "insonation_deg": result.insonation_deg, "warnings": list(result.warnings),
+                         "frame_id": key.frame_id}
+    ctx.state.doppler_image = result.image
+    flow = bool(np.isfinite(result.velocity_map).any())
+    return {"organ": organ.key, "mode": mode, "flow_detected": flow,
+            "insonation_deg": round(float(result.insonation_deg), 1),
+            "measurements": {k: round(float(v), 3) for k, v in result.measurements.items()},
+            "warnings": list(result.warnings), "frame_id": key.frame_id}
+
+
+def save_images(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Write the last ``count`` key frames (frozen frame first) as PNG files and stream them."""
+    count = int(args.get("count", 3))
+    frames = list(reversed(ctx.state.key_frames))
+    if ctx.state.frozen is not None:
+        frames = [ctx.state.frozen] + [f for f in frames if f.frame_id != ctx.state.frozen.frame_id]
+    if not frames and ctx.world.in_contact():
+        frames = [_keep(ctx, ctx.imaging.capture(ctx.world))]
+    if not frames:
+        raise SkillError("save_images: no images yet; the probe has not been on the skin")
+    folder = Path(ctx.settings.exam.output_dir) / ctx.plan_id
+    folder.mkdir(parents=True, exist_ok=True)
+    saved: list[str] = []
+    for key in frames[:count]:
+        ok, png = cv2.imencode(".png", np.ascontiguousarray(key.image))
+        if not ok:
+            raise SkillError(f"save_images: could not encode frame {key.frame_id}")
+        path = folder / f"{key.frame_id}.png"
+        path.write_bytes(png.tobytes())
+        saved.append(key.frame_id)
+        if ctx.frames is not None:
+            h, w = key.image.shape[:2]
+            ctx.frames.publish_frame(frame_id=f"{key.frame_id}-saved", source="ultrasound", t=key.t,
+                                     encoding="png", width=w, height=h, data=png.tobytes())
+    ctx.state.saved_frame_ids.extend(saved)
+    return {"saved": len(saved), "requested": count, "frame_ids": saved, "folder": str(folder)}

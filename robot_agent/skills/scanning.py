@@ -1,0 +1,149 @@
+"""Skills that put the probe on the patient and move it: the sweep, vessel tracking, going home.
+
+A sweep is: approach the path start (force-controlled descent to the set-point), follow the skin path
+under admittance with the probe across the sweep (each frame a cross-section), then slide back to the
+position whose frame showed the most of the organ and rest there, in contact, for the image-based steps
+that follow (segment, freeze, measure, Doppler).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from robot_agent.control.cycle import CycleSample
+from robot_agent.skills.context import SkillContext, SkillError
+from robot_agent.skills.state import ScanTarget
+
+#: Rest this long at the best view so the force settles and a steady frame is formed.
+VIEW_SETTLE_S = 0.3
+#: Vessel tracking moves this far between image-based corrections, and corrects at most this much.
+TRACK_STEP_M = 0.01
+TRACK_MAX_CORRECTION_M = 0.006
+
+
+def _across(normal: np.ndarray, sweep: np.ndarray) -> np.ndarray:
+    """The probe's array direction for a transverse sweep: in the skin plane, across the sweep."""
+    across = np.cross(normal, sweep)
+    return across / max(float(np.linalg.norm(across)), 1e-12)
+
+
+def require_target(ctx: SkillContext, api: str) -> ScanTarget:
+    target = ctx.state.target
+    if target is None:
+        raise SkillError(f"{api}: no scan path yet; detect_organ must run first")
+    return target
+
+
+def _force_summary(samples: list[CycleSample]) -> dict[str, float]:
+    touching = [s for s in samples if s.in_contact]
+    if not touching:
+        return {"force_mean_n": 0.0, "force_rmse_n": 0.0, "force_max_n": 0.0}
+    f = np.array([s.contact_force_n for s in touching])
+    sp = np.array([s.setpoint_n for s in touching])
+    return {"force_mean_n": round(float(f.mean()), 3), "force_rmse_n": round(float(np.sqrt(np.mean((f - sp) ** 2))), 3),
+            "force_max_n": round(float(f.max()), 3)}
+
+
+def execute_robot(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Sweep the planned path in contact, then rest at the best view of the organ."""
+    target = require_target(ctx, "execute_robot")
+    motion, imaging, world = ctx.motion, ctx.imaging, ctx.world
+    points, normals = target.path_points, target.path_normals
+    sweep = points[-1] - points[0]
+    probe_x = _across(normals[len(normals) // 2], sweep)
+    t0 = world.time
+    ctx.moved(motion.approach(points[0], normals[0], probe_x))
+    imaging.views = []
+    imaging.tracking = (target.organ, None)
+    try:
+        swept = ctx.moved(motion.scan(points, normals, ctx.settings.exam.scan_speed_m_s, probe_x))
+    finally:
+        imaging.tracking = None
+    views = list(imaging.views)
+    best = max(views, key=lambda v: v.area_mm2) if views else None
+    if best is None or best.area_mm2 <= 0.0:
+        ctx.state.scanned = True
+        raise SkillError(f"execute_robot: the {target.organ} did not show in any frame of the sweep")
+    index = int(np.argmin(np.linalg.norm(points - best.tcp_position, axis=1)))
+    target.view_index = index
+    back = slice(len(points) - 1, index - 1 if index > 0 else None, -1)
+    if len(points) - 1 - index >= 2:
+        ctx.moved(motion.scan(points[back], normals[back], ctx.settings.exam.scan_speed_m_s, probe_x))
+    ctx.moved(motion.hold(VIEW_SETTLE_S))
+    frame = imaging.capture(world)
+    ctx.state.scanned = True
+    hold_until = ctx.state.breath_hold_until
+    return {
+        "organ": target.organ_key,
+        "duration_s": round(world.time - t0, 3),
+        "sweep_frames": len(views),
+        "best_view_area_mm2": round(best.area_mm2, 1),
+        "best_view_index": index,
+        "in_contact": bool(frame.contact),
+        "image_quality": round(float(frame.quality), 3),
+        "within_breath_hold": None if hold_until is None else bool(world.time <= hold_until),
+        **_force_summary(swept.samples),
+    }
+
+
+def track_vessel(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Follow the artery along its course, re-centring the probe on the lumen from each frame."""
+    from robot_agent.perception.segmentation import segment_frame
+
+    organ = str(args["organ"])
+    target = require_target(ctx, "track_vessel")
+    if target.organ != organ:
+        raise SkillError(f"track_vessel: the scan path is for the {target.organ}, not the {organ}; "
+                         "detect_organ the artery first")
+    motion, world, imaging = ctx.motion, ctx.world, ctx.imaging
+    if not world.in_contact():
+        raise SkillError("track_vessel: the probe is not on the skin; execute_robot first")
+    points = target.path_points
+    course = points[-1] - points[0]
+    course /= np.linalg.norm(course)
+    offsets: list[float] = []
+    lost = 0
+    shift = np.zeros(3)
+    start, _ = world.tcp_pose()
+    remaining = float(np.dot(points[-1] - start, course))
+    steps = max(1, int(np.ceil(remaining / TRACK_STEP_M)))
+    for k in range(steps):
+        frame = imaging.capture(world)
+        seg = segment_frame(frame, organ)
+        p, R = world.tcp_pose()
+        if seg.found and seg.centroid_px is not None:
+            lateral_m = frame.col_lateral_mm(seg.centroid_px[1]) / 1000.0
+            offsets.append(abs(lateral_m) * 1000.0)
+            correction = float(np.clip(lateral_m, -TRACK_MAX_CORRECTION_M, TRACK_MAX_CORRECTION_M))
+            shift = shift + correction * R[:, 0]
+        else:
+            lost += 1
+        a = start + shift + k * TRACK_STEP_M * course
+        b = start + shift + min((k + 1) * TRACK_STEP_M, remaining) * course
+        seg_pts, seg_nrm = [], []
+        for u in np.linspace(0.0, 1.0, 5):
+            xy = (1 - u) * a + u * b
+            try:
+                sp, sn = world.skin_surface(float(xy[0]), float(xy[1]), frame="world")
+            except ValueError:
+                raise SkillError("track_vessel: the vessel's course leaves the body") from None
+            seg_pts.append(sp)
+            seg_nrm.append(sn)
+        ctx.moved(motion.scan(np.array(seg_pts), np.array(seg_nrm), ctx.settings.exam.scan_speed_m_s, R[:, 0]))
+    if not offsets:
+        raise SkillError(f"track_vessel: the {organ} lumen was not found in any frame")
+    return {
+        "organ": target.organ_key,
+        "steps": steps,
+        "lost_frames": lost,
+        "mean_abs_offset_mm": round(float(np.mean(offsets)), 2),
+        "max_abs_offset_mm": round(float(np.max(offsets)), 2),
+    }
+
+
+def return_home(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Lift the probe off the patient and move to the home pose."""
+    ctx.moved(ctx.motion.home())
+    return {"home": True, "in_contact": bool(ctx.world.in_contact())}
