@@ -80,6 +80,9 @@ class SegmentationConfig(BaseModel):
     merge_min_contrast_weight: float = 0.5
     #: ... and whose bounding box comes within this fraction of the best one's size of it.
     merge_gap_fraction: float = 0.15
+    #: Solid organs: the final mask is opened by a disc of this fraction of its equivalent diameter.
+    bridge_fraction: float = 0.12
+    bridge_keep_fraction: float = 0.3
     #: Spread (as fractions of the image width / height) of the position preference.
     lateral_sigma: float = 0.2
     depth_sigma: float = 0.25
@@ -137,6 +140,21 @@ def _fill_small_holes(mask: np.ndarray, max_fraction: float) -> np.ndarray:
         if not touches and a <= max_fraction * area:
             out[lab == i] = True
     return out
+
+
+def _cut_bridges(mask: np.ndarray, fraction: float, keep_fraction: float) -> np.ndarray:
+    """Open the mask with a disc scaled to its size and keep its large pieces: cuts the thin bridge by
+    which a faint organ's mask leaks into a neighbour's edge band (organs are compact blobs), while an
+    organ split in two by what lies inside it keeps both halves."""
+    eq_d = 2.0 * math.sqrt(float(mask.sum()) / math.pi)
+    r = max(2, int(fraction * eq_d))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    opened = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_OPEN, k).astype(bool)
+    if not opened.any():
+        return mask
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(opened.astype(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    return np.isin(lab, 1 + np.flatnonzero(areas >= keep_fraction * areas.max()))
 
 
 def _masked_blur(img: np.ndarray, support: np.ndarray, sigma: float) -> np.ndarray:
@@ -288,6 +306,8 @@ def segment(
                     and cw >= cfg.merge_min_contrast_weight):
                 keep.append(i)
     mask = _fill_small_holes(np.isin(lab, keep), cfg.max_hole_fraction)
+    if not prior.anechoic:
+        mask = _cut_bridges(mask, cfg.bridge_fraction, cfg.bridge_keep_fraction)
     cy, cx = (float(v) for v in np.argwhere(mask).mean(axis=0))
     area = int(mask.sum())
     conf = float(min(1.0, best_score / math.sqrt(area)))

@@ -13,10 +13,10 @@ from robot_agent.sim.ultrasound import UltrasoundConfig, UltrasoundSimulator, or
 
 #: Offsets of the sweep frames, as fractions of the organ's semi-axis along its sweep direction.
 SWEEP = (-0.5, -0.25, 0.0, 0.25, 0.5)
-#: Mean Dice each organ must reach over its sweep. Measured (seed 11): anechoic 0.92-0.96, thyroid, spleen
-#: and pancreas 0.93-0.97, liver ~0.90 (its frame behind the gallbladder's enhancement ~0.75), kidneys
-#: 0.78-0.86: the faintest organ, 2 dB over soft tissue, whose frames next to the brighter pancreas can
-#: bleed into it (one frame ~0.56).
+#: Mean Dice each organ must reach over its sweep. Measured (seeds 11 and 1): anechoic 0.92-0.96,
+#: thyroid, spleen and pancreas 0.91-0.97, liver 0.92 (its frame behind the gallbladder's enhancement
+#: ~0.76), kidneys 0.71-0.85: the faintest organ, 2 dB over soft tissue; the left one's frames next to the
+#: brighter pancreas bleed into its edge band (worst frame ~0.53).
 MIN_DICE = {
     "carotid_artery": 0.85, "femoral_artery": 0.85, "gallbladder": 0.85, "bladder": 0.85,
     "thyroid": 0.85, "spleen": 0.85, "pancreas": 0.85, "liver": 0.8, "kidney": 0.65,
@@ -25,8 +25,9 @@ MIN_DICE = {
 MIN_FRAME_DICE = {"kidney": 0.45}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def sim() -> UltrasoundSimulator:
+    """A fresh seeded simulator per test, so a test's frames do not depend on which tests ran before."""
     return UltrasoundSimulator(UltrasoundConfig(seed=11))
 
 
