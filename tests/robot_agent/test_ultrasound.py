@@ -22,8 +22,9 @@ from robot_agent.sim.ultrasound import (
 )
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def sim() -> UltrasoundSimulator:
+    """Fresh and seeded per test: a test's speckle does not depend on which tests ran before it."""
     return UltrasoundSimulator(UltrasoundConfig(seed=7))
 
 
