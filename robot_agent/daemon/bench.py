@@ -74,14 +74,17 @@ def bench_redis(
     timeout_s: float = 5.0,
     in_process: bool = False,
     cycles: int = 2000,
+    baseline: bool = True,
 ) -> dict[str, Any]:
     """Round-trip latency of ``n`` commands (after ``warmup`` untimed ones), in milliseconds.
 
     The agent runs in a child process by default (as on the robot PC, its own interpreter, so client and
     agent do not share a GIL); ``in_process=True`` runs it on a thread instead. ``cycles`` sets how many
-    guard cycles ``guard_cycle_ms`` times (1 ms apart). Runs under a fresh key prefix and deletes every key
+    guard cycles ``guard_cycle_ms`` times (1 ms apart). ``baseline`` also times a bare echo (XREADGROUP ->
+    XADD, no decoding, validation or bookkeeping) the same way, as ``baseline_ms``: the floor this machine's
+    scheduler and Redis set, so the agent's own share can be read off. Runs under a fresh key prefix and deletes every key
     it made. Returns ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms",
-    "guard_cycle_ms", "agent"}`` (percentiles by the inclusive method).
+    "guard_cycle_ms", "baseline_ms", "agent"}`` (percentiles by the inclusive method).
     """
     if n < 2:
         raise ValueError("bench_redis needs n >= 2 for percentiles")
@@ -110,6 +113,7 @@ def bench_redis(
                 samples.append((t1 - t0) * 1000)
         poll = bench_control_poll(client, names.control, robot_id="bench")
         cycle = bench_guard_cycle(client, config, n=cycles)
+        floor = _bench_baseline(client, redis_url, prefix, n, warmup, timeout_s, in_process) if baseline else None
     finally:
         stop()
         keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
@@ -118,6 +122,7 @@ def bench_redis(
         client.close()
     return {"n": len(samples), "round_trip_ms": _percentiles(samples),
             "mean_ms": round(statistics.fmean(samples), 4), "control_poll_ms": poll, "guard_cycle_ms": cycle,
+            "baseline_ms": floor,
             "agent": "thread" if in_process else "process"}
 
 
@@ -209,3 +214,45 @@ def bench_guard_cycle(client: redis.Redis, config: DaemonConfig, n: int = 2000) 
     out["mean"] = round(statistics.fmean(times), 4)
     out["share_of_2ms_cycle"] = round(statistics.fmean(times) / 2.0, 4)
     return out
+
+
+def _echo_main(redis_url: str, stream: str, events: str, group: str) -> None:
+    """The baseline consumer: acknowledge each entry with one XADD, nothing else."""
+    r = redis.Redis.from_url(redis_url)
+    while True:
+        reply = r.xreadgroup(group, "echo", {stream: ">"}, count=1, block=1000)
+        for _s, items in reply or []:
+            for raw_id, fields in items:
+                if fields.get(b"quit"):
+                    return
+                r.xadd(events, {"k": fields[b"k"]})
+                r.xack(stream, group, raw_id)
+
+
+def _bench_baseline(
+    client: redis.Redis, url: str, prefix: str, n: int, warmup: int, timeout_s: float, in_process: bool
+) -> dict[str, float]:
+    stream, events, group = f"{prefix}:echo:commands", f"{prefix}:echo:events", "echo"
+    client.xgroup_create(stream, group, id="$", mkstream=True)
+    if in_process:
+        worker: Any = threading.Thread(target=_echo_main, args=(url, stream, events, group), daemon=True)
+    else:
+        worker = multiprocessing.get_context("spawn").Process(target=_echo_main, args=(url, stream, events, group),
+                                                              daemon=True)
+    worker.start()
+    last = "0-0"
+    times: list[float] = []
+    try:
+        for k in range(warmup + n):
+            t0 = time.perf_counter()
+            client.xadd(stream, {"k": str(k)})
+            reply = client.xread({events: last}, count=1, block=int(timeout_s * 1000))
+            if not reply:
+                raise TimeoutError("baseline echo did not answer")
+            last = reply[0][1][0][0]
+            if k >= warmup:
+                times.append((time.perf_counter() - t0) * 1000)
+    finally:
+        client.xadd(stream, {"quit": "1", "k": "-"})
+        worker.join(timeout=5)
+    return _percentiles(times)

@@ -28,10 +28,11 @@ def test_bench_redis_measures_2000_round_trips_and_cleans_up(redis_client: redis
     assert rt["p50"] < 20, result
     assert result["control_poll_ms"]["p50"] < 5, result
     assert 0 < result["guard_cycle_ms"]["mean"] < 2, result  # the per-cycle overhead fits a 500 Hz cycle
+    assert 0 < result["baseline_ms"]["p50"] <= result["baseline_ms"]["p99"], result
     assert set(redis_client.scan_iter(match="uspilot-bench-*", count=1000)) <= before  # nothing left behind
 
 
 def test_bench_redis_in_process_agent(redis_url: str) -> None:
-    result = bench_redis(50, redis_url=redis_url, warmup=5, in_process=True, cycles=100)
-    assert result["n"] == 50 and result["agent"] == "thread"
+    result = bench_redis(50, redis_url=redis_url, warmup=5, in_process=True, cycles=100, baseline=False)
+    assert result["n"] == 50 and result["agent"] == "thread" and result["baseline_ms"] is None
     assert result["round_trip_ms"]["p50"] < 20, result
