@@ -30,6 +30,14 @@ app.add_typer(train_app, name="train")
 data_app = typer.Typer(help="Datasets: build the Instruction Set and the Question Set.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
 
+# The robot PC's commands live with the robot agent; mounted here so one `uspilot` serves both sides.
+from robot_agent import cli as robot_cli  # noqa: E402
+
+app.command("agent")(robot_cli.agent)
+app.add_typer(robot_cli.sim_app, name="sim")
+bench_app.command("control")(robot_cli.bench_control)
+bench_app.command("redis")(robot_cli.bench_redis)
+
 EXIT_BAD_INPUT = 2
 EXIT_UNAVAILABLE = 3
 

@@ -116,6 +116,8 @@ def organ(name: str, side: str | None = None) -> Organ:
     for o in matches:
         if o.side in (want, "midline"):
             return o
+    if side is None and len(matches) == 1:  # an unpaired organ off the midline (the spleen)
+        return matches[0]
     raise KeyError(f"organ {name!r} has no side {want!r}")
 
 

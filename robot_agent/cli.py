@@ -1,0 +1,142 @@
+"""The robot PC's commands, mounted into ``uspilot``: ``agent``, ``sim scan``, ``bench control|redis``.
+
+Imports stay inside the commands so ``uspilot --help`` (and the server's commands) never load MuJoCo.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+EXIT_BAD_INPUT = 2
+EXIT_UNAVAILABLE = 3
+
+sim_app = typer.Typer(help="The simulated scanning cell: run a scan headless, with plots and frames.",
+                      no_args_is_help=True)
+
+
+def _fail(message: str, code: int = EXIT_BAD_INPUT) -> None:
+    typer.echo(f"uspilot: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def _emit(obj: dict) -> None:
+    sys.stdout.write(json.dumps(obj, ensure_ascii=False) + "\n")
+    sys.stdout.flush()
+
+
+def _organ_or_fail(name: str) -> str:
+    from robot_agent.sim import anatomy
+
+    try:
+        anatomy.organ(name)
+    except KeyError as exc:
+        _fail(str(exc.args[0]))
+    return name
+
+
+def agent(
+    robot_id: Annotated[str | None, typer.Option(help="Robot id (stream keys uspilot:<id>:...).")] = None,
+    redis_url: Annotated[str | None, typer.Option(help="Redis URL (settings: USPILOT_AGENT_DAEMON__REDIS_URL).")
+                         ] = None,
+    prefix: Annotated[str | None, typer.Option(help="Stream key prefix.")] = None,
+    reset_estop: Annotated[bool, typer.Option("--reset-estop", help="Clear a latched e-stop and exit.")] = False,
+    log_level: Annotated[str, typer.Option()] = "INFO",
+) -> None:
+    """Run the robot agent daemon on the simulated cell: consume plans, execute, stream telemetry."""
+    import logging
+
+    import redis
+    from pydantic import ValidationError
+
+    from robot_agent.daemon.agent import make_client, run_agent
+    from robot_agent.settings import AgentSettings
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        settings = AgentSettings()
+        overrides = {k: v for k, v in (("robot_id", robot_id), ("redis_url", redis_url), ("stream_prefix", prefix))
+                     if v is not None}
+        daemon = settings.daemon.model_copy(update=overrides)
+        daemon = type(daemon).model_validate(daemon.model_dump())  # re-validate the overridden ids
+    except ValidationError as exc:
+        _fail(f"bad agent settings: {exc.errors(include_url=False)[0]['msg']}")
+    settings = settings.model_copy(update={"daemon": daemon})
+    if reset_estop:
+        try:
+            cleared = make_client(daemon).delete(daemon.estop_key)
+        except redis.RedisError as exc:
+            _fail(f"cannot reach Redis at {daemon.redis_url}: {exc}", EXIT_UNAVAILABLE)
+        typer.echo("e-stop latch cleared" if cleared else "no e-stop latch was set")
+        return
+    from robot_agent.reports import RedisReportSink
+    from robot_agent.runner import SimRunner
+
+    client = redis.Redis.from_url(daemon.redis_url, socket_connect_timeout=2, socket_timeout=5)
+    runner = SimRunner(settings, reports=RedisReportSink(client, daemon.names))
+    try:
+        run_agent(daemon, runner)
+    finally:
+        runner.close()
+
+
+@sim_app.command("scan")
+def sim_scan(
+    organ: Annotated[str, typer.Option(help="Organ to examine (graph name, e.g. liver, carotid_artery).")] = "liver",
+    out: Annotated[Path, typer.Option(help="Folder for the force plot, frames and the report.")] = Path("sim-out"),
+    full: Annotated[bool, typer.Option("--full/--sweep", help="The whole examination, or only the sweep.")] = True,
+    setpoint: Annotated[float | None, typer.Option(min=0.5, max=20.0, help="Contact force set-point (N).")] = None,
+    realtime: Annotated[bool, typer.Option("--realtime", help="Pace the simulation to wall-clock time.")] = False,
+) -> None:
+    """Run one scan headless; write force-vs-time (PNG), a few B-mode frames and the report."""
+    from robot_agent.sim_scan import run_sim_scan
+
+    _organ_or_fail(organ)
+    summary = run_sim_scan(organ, out, full=full, setpoint_n=setpoint, realtime=realtime)
+    _emit(summary)
+    if summary["status"] != "completed":
+        raise typer.Exit(1)
+
+
+def bench_control(
+    organs: Annotated[str | None, typer.Option(help="Comma-separated organs (default: all nine).")] = None,
+    setpoints: Annotated[str, typer.Option(help="Comma-separated force set-points (N).")] = "5,3",
+    as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """Force tracking RMSE per set-point, settling, control rate, real-time factor, Dice, localisation."""
+    from robot_agent.bench_control import run_control_bench
+
+    names = [_organ_or_fail(o.strip()) for o in organs.split(",")] if organs else None
+    try:
+        values = [float(s) for s in setpoints.split(",") if s.strip()]
+    except ValueError:
+        _fail("--setpoints must be numbers, e.g. 5,3")
+    report = run_control_bench(names, values, progress=not as_json)
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
+
+
+def bench_redis(
+    n: Annotated[int, typer.Option(min=2, help="Timed commands (after a short warm-up).")] = 2000,
+    redis_url: Annotated[str, typer.Option(help="Redis to measure against.")] = "redis://127.0.0.1:6379/0",
+    as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """Command → agent acknowledgement round trip over Redis Streams: p50 / p99 / max (ms)."""
+    import redis
+
+    from robot_agent.daemon.bench import bench_redis as run
+
+    try:
+        report = run(n, redis_url=redis_url)
+    except (redis.RedisError, TimeoutError) as exc:
+        _fail(f"Redis benchmark could not run: {exc}", EXIT_UNAVAILABLE)
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
