@@ -61,6 +61,13 @@ class LocalisationConfig(BaseModel):
     run_gap_m: float = 0.012
     #: The legs: at least this long a stretch of two-run slices at one end of the body.
     min_leg_length_m: float = 0.08
+    #: A landmark is hidden when a non-skin object stands above the table within this distance of it
+    #: (along the body axis) over the body; the confidence is then scaled by occluded_confidence.
+    landmark_clear_m: float = 0.04
+    occluded_confidence: float = 0.5
+    rim_px: int = 4
+    #: The trunk begins where the body is one piece this many slices in a row.
+    trunk_slices: int = 3
     #: Midline fit: slice centres further than this from the line are occluded edges, not the midline.
     axis_outlier_m: float = 0.01
     #: Skin points within this xy radius give the skin height at an estimate.
@@ -177,8 +184,11 @@ class BodyModel:
     vertex_xy: np.ndarray
     trunk_half_width: float
     body_length: float
-    #: 0..1: how clearly the landmarks were found (legs split seen, head narrow).
+    #: 0..1: how clearly the landmarks were found (the legs' split seen, nothing lying over a landmark).
     confidence: float
+    #: Something (the arm) hides the crotch or the vertex: the estimate may be off by centimetres; park
+    #: the arm clear of the camera's view and look again.
+    landmark_hidden: bool = False
 
 
 @dataclass(frozen=True)
@@ -311,40 +321,33 @@ def find_body(rgb: np.ndarray, depth: np.ndarray, camera: CameraModel,
     idx = np.clip(np.digitize(s, edges) - 1, 0, len(edges) - 2)
     order = np.argsort(idx)
     splits = np.searchsorted(idx[order], np.arange(len(edges)))
-    runs, span = [], []
-    for i in range(len(edges) - 1):
-        ti = t[order[splits[i]:splits[i + 1]]]
-        runs.append(_runs(ti, cfg.run_gap_m))
-        span.append(float(ti.max() - ti.min()) if ti.size else 0.0)
-    runs_a = np.array(runs)
-    span_a = np.array(span)
+    runs_a = np.array([_runs(t[order[splits[i]:splits[i + 1]]], cfg.run_gap_m) for i in range(len(edges) - 1)])
     n_leg = max(1, round(cfg.min_leg_length_m / cfg.slice_m))
 
     def leg_stretch(seq: np.ndarray) -> tuple[int, int]:
-        """(length, start) of the stretch of two-run slices near this end (a few edge slices skipped)."""
-        start = 0
-        while start < min(5, len(seq)) and seq[start] != 2:
-            start += 1
-        n = 0
-        for r in seq[start:]:
-            if r == 2:
-                n += 1
-            elif n > 0:
-                break
-        return n, start
+        """(two-run slices, index of the crotch) walking in from this end: the legs run until the body
+        is one piece for ``trunk_slices`` slices in a row (the arm lying across a leg may break a
+        slice's count; that does not end the legs)."""
+        n2, j = 0, 0
+        while j < len(seq):
+            if seq[j] >= 2:
+                n2 += 1
+            elif n2 > 0 and np.all(seq[j:j + cfg.trunk_slices] == 1):
+                return n2, j
+            j += 1
+        return n2, j
 
-    lo_len, lo_start = leg_stretch(runs_a)
-    hi_len, hi_start = leg_stretch(runs_a[::-1])
+    lo_len, lo_crotch = leg_stretch(runs_a)
+    hi_len, hi_crotch = leg_stretch(runs_a[::-1])
     legs_seen = max(lo_len, hi_len) >= n_leg
     if lo_len >= hi_len:  # the legs are at the low-s end: the head is at the high end
-        crotch_s = edges[lo_start + lo_len]
+        crotch_s = edges[lo_crotch]
         vertex_s = hi
     else:
         axis, across = -axis, -across
         s, t = -s, -t
-        crotch_s = -edges[len(edges) - 1 - (hi_start + hi_len)]
+        crotch_s = -edges[len(edges) - 1 - hi_crotch]
         vertex_s = -lo
-        span_a = span_a[::-1]
     # Patient's right (supine, facing up): up x head.
     right = np.array([-axis[1], axis[0]])
     # Trunk half-width: the widest slice between the crotch and 70 % of the way to the vertex.
@@ -358,11 +361,20 @@ def find_body(rgb: np.ndarray, depth: np.ndarray, camera: CameraModel,
             tb = tt[bins == b]
             if tb.size > 10:
                 half_w = max(half_w, float(np.quantile(tb, 0.995) - np.quantile(tb, 0.005)) / 2.0)
-    conf = 1.0 if legs_seen else 0.4
+    # Is a landmark hidden? Things standing above the table that are not skin (the arm, the probe)
+    # over the crotch or the vertex mean the landmark may lie anywhere under them.
+    # (The shaded rim of the body, too dark to pass as skin, is not an occluder: a ring is left out.)
+    rim = cv2.dilate(body.astype(np.uint8), np.ones((2 * cfg.rim_px + 1,) * 2, np.uint8)).astype(bool)
+    occluder = (above > cfg.min_height_above_table) & ~skin & ~rim
+    occ_xy = pts[..., :2][occluder].astype(np.float64)
+    occ_s, occ_t = (occ_xy - mean) @ axis, (occ_xy - mean) @ across
+    near_body = np.abs(occ_t) < 1.2 * max(half_w, 0.05)
+    hidden = [bool(np.any(near_body & (np.abs(occ_s - ls) < cfg.landmark_clear_m))) for ls in (crotch_s, vertex_s)]
+    conf = (1.0 if legs_seen else 0.4) * (cfg.occluded_confidence if any(hidden) else 1.0)
     return BodyModel(
         mask=body, seen=seen, table_height=table_z, axis=axis, right=right,
         crotch_xy=mean + crotch_s * axis, vertex_xy=mean + vertex_s * axis,
-        trunk_half_width=half_w, body_length=float(hi - lo), confidence=conf,
+        trunk_half_width=half_w, body_length=float(hi - lo), confidence=conf, landmark_hidden=any(hidden),
     )
 
 

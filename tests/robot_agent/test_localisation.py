@@ -167,3 +167,30 @@ def test_low_resolution_camera_and_intrinsics_matrix(cell: tuple[SimWorld, mujoc
     worst = max(float(np.linalg.norm(locs[o.key].skin_point[:2] - to_world(np.array(o.center))[:2]))
                 for o in anatomy.ORGANS)
     assert worst <= MAX_ERROR_M
+
+
+def test_patient_lying_the_other_way_round(cell: tuple[SimWorld, mujoco.Renderer]) -> None:
+    """Head at the other end of the table: the axis flips. With the arm at home its links lie over the
+    crotch, which is flagged (lower confidence); swung aside, every organ is within 2 cm again."""
+    world, renderer = cell
+    to_world = _place_patient(world, 0.0, 0.0, 180.0)
+    try:
+        rgb, depth, cam = _render(world, renderer)
+        body = find_body(rgb, depth, cam)
+        assert body.axis[0] < -0.99 and body.landmark_hidden and body.confidence < 1.0
+        q = world.home_q.copy()
+        q[0] -= 1.57
+        q[1] = q[2] = 0.0
+        world.reset(q)
+        rgb, depth, cam = _render(world, renderer)
+        body = find_body(rgb, depth, cam)
+        locs = localise_organs(rgb, depth, cam)
+    finally:
+        _place_patient(world, 0.0, 0.0, 0.0)
+        world.reset()
+    assert not body.landmark_hidden and body.confidence == 1.0
+    for o in anatomy.ORGANS:
+        err = float(np.linalg.norm(locs[o.key].skin_point[:2] - to_world(np.array(o.center))[:2]))
+        assert err <= MAX_ERROR_M, (o.key, err)
+    # The patient's right is now the world's -y.
+    assert locs["kidney_right"].skin_point[1] < 0 < locs["kidney_left"].skin_point[1]
