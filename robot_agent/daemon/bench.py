@@ -75,6 +75,7 @@ def bench_redis(
     in_process: bool = False,
     cycles: int = 2000,
     baseline: bool = True,
+    prefix: str | None = None,
 ) -> dict[str, Any]:
     """Round-trip latency of ``n`` commands (after ``warmup`` untimed ones), in milliseconds.
 
@@ -83,12 +84,12 @@ def bench_redis(
     guard cycles ``guard_cycle_ms`` times (1 ms apart). ``baseline`` also times a bare echo (XREADGROUP ->
     XADD, no decoding, validation or bookkeeping) the same way, as ``baseline_ms``: the floor this machine's
     scheduler and Redis set, so the agent's own share can be read off. Runs under a fresh key prefix and deletes every key
-    it made. Returns ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms",
+    it made (``prefix``: that prefix; a fresh one by default). Returns ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms",
     "guard_cycle_ms", "baseline_ms", "agent"}`` (percentiles by the inclusive method).
     """
     if n < 2:
         raise ValueError("bench_redis needs n >= 2 for percentiles")
-    prefix = f"uspilot-bench-{uuid4().hex[:8]}"
+    prefix = prefix or f"uspilot-bench-{uuid4().hex[:8]}"
     config = DaemonConfig(redis_url=redis_url, stream_prefix=prefix, robot_id="bench", block_ms=1000,
                           consumer="bench-agent", heartbeat_period_s=1.0)
     names = config.names

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from uuid import uuid4
+
 import pytest
 import redis
 
@@ -16,8 +18,8 @@ def test_percentiles_are_inclusive() -> None:
 
 
 def test_bench_redis_measures_2000_round_trips_and_cleans_up(redis_client: redis.Redis, redis_url: str) -> None:
-    before = set(redis_client.scan_iter(match="uspilot-bench-*", count=1000))
-    result = bench_redis(redis_url=redis_url, warmup=20)
+    prefix = f"uspilot-test-bench-{uuid4().hex[:8]}"
+    result = bench_redis(redis_url=redis_url, warmup=20, prefix=prefix)
     assert result["n"] == 2000
     rt = result["round_trip_ms"]
     assert set(rt) == {"p50", "p99", "max"}
@@ -29,7 +31,7 @@ def test_bench_redis_measures_2000_round_trips_and_cleans_up(redis_client: redis
     assert result["control_poll_ms"]["p50"] < 5, result
     assert 0 < result["guard_cycle_ms"]["mean"] < 2, result  # the per-cycle overhead fits a 500 Hz cycle
     assert 0 < result["baseline_ms"]["p50"] <= result["baseline_ms"]["p99"], result
-    assert set(redis_client.scan_iter(match="uspilot-bench-*", count=1000)) <= before  # nothing left behind
+    assert list(redis_client.scan_iter(match=f"{prefix}:*", count=1000)) == []  # nothing left behind
 
 
 def test_bench_redis_in_process_agent(redis_url: str) -> None:
