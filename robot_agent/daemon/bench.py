@@ -82,10 +82,12 @@ def bench_redis(
     The agent runs in a child process by default (as on the robot PC, its own interpreter, so client and
     agent do not share a GIL); ``in_process=True`` runs it on a thread instead. ``cycles`` sets how many
     guard cycles ``guard_cycle_ms`` times (1 ms apart). ``baseline`` also times a bare echo (XREADGROUP ->
-    XADD, no decoding, validation or bookkeeping) the same way, as ``baseline_ms``: the floor this machine's
-    scheduler and Redis set, so the agent's own share can be read off. Runs under a fresh key prefix and deletes every key
-    it made (``prefix``: that prefix; a fresh one by default). Returns ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms",
-    "guard_cycle_ms", "baseline_ms", "agent"}`` (percentiles by the inclusive method).
+    XADD, no decoding, validation or bookkeeping) the same way, as ``baseline_ms``: the floor this
+    machine's scheduler and Redis set, so the agent's own share can be read off. Keys live under
+    ``prefix`` (a fresh one by default) and are all deleted at the end.
+
+    Returns ``{"n", "round_trip_ms": {"p50", "p99", "max"}, "mean_ms", "control_poll_ms",
+    "guard_cycle_ms", "baseline_ms", "agent"}``; percentiles by the inclusive method.
     """
     if n < 2:
         raise ValueError("bench_redis needs n >= 2 for percentiles")
