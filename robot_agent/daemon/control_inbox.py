@@ -95,7 +95,8 @@ class ControlInbox:
 class ControlGuard:
     """The daemon's :class:`~robot_agent.control.cycle.CycleGuard`: control stream -> per-cycle verdicts.
 
-    - ``interrupt`` -> HOLD on every cycle until ``continue`` (the plan pauses, it is not ended);
+    - ``interrupt`` -> HOLD on every cycle until ``continue`` (the plan pauses, it is not ended); read
+      between steps or while idle, it keeps the next step from starting until ``continue``;
     - ``estop`` -> ABORT, latched: the agent ends the plan (remaining steps skipped), calls safe_stop and
       refuses motion until :meth:`~robot_agent.daemon.agent.Agent.reset_estop` clears the latch; a
       ``continue`` does *not* clear an e-stop;
