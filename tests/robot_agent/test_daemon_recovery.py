@@ -40,18 +40,20 @@ def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
     return None if raw is None else json.loads(raw)
 
 
-def _spawn_agent(config_json: str, redis_url: str, log_key: str) -> subprocess.Popen:
+def _spawn_agent(config_json: str, redis_url: str, log_key: str, stderr_path: Path) -> subprocess.Popen:
     env = {**os.environ, "USPILOT_TEST_RUNNER_REDIS": redis_url, "USPILOT_TEST_RUNNER_LOG": log_key,
            "USPILOT_TEST_RUNNER_CYCLES": "100", "PYTHONPATH": str(REPO_ROOT)}
-    return subprocess.Popen(
-        [sys.executable, "-m", "robot_agent.daemon", "run", "--runner",
-         "tests.robot_agent.test_daemon_support:make_subprocess_runner", "--config-json", config_json,
-         "--log-level", "WARNING"],
-        cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )
+    with stderr_path.open("ab") as err:  # a file, not a pipe nobody reads (a full pipe would block the agent)
+        return subprocess.Popen(
+            [sys.executable, "-m", "robot_agent.daemon", "run", "--runner",
+             "tests.robot_agent.test_daemon_support:make_subprocess_runner", "--config-json", config_json,
+             "--log-level", "WARNING"],
+            cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err,
+        )
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def _stop(proc: subprocess.Popen) -> int:
+    """SIGTERM, as a service manager would; returns the exit code (killed after 10 s if it hangs)."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -59,15 +61,17 @@ def _stop(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+    return proc.returncode
 
 
 def test_sigkill_mid_plan_neither_loses_nor_repeats_a_step(
-    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str, tmp_path: Path
 ) -> None:
     names = stream_names
     cfg = agent_config(names, redis_url, heartbeat_period_s=0.1).model_dump_json()
     log_key = f"{names.prefix}:testlog"
-    first = _spawn_agent(cfg, redis_url, log_key)
+    stderr = tmp_path / "agent.stderr"
+    first = _spawn_agent(cfg, redis_url, log_key, stderr)
     try:
         wait_for(lambda: redis_client.xlen(names.heartbeat), timeout=30, what="agent up")
         send_command(redis_client, names, make_plan(), "A")  # 5 steps, ~0.4 s each
@@ -83,12 +87,13 @@ def test_sigkill_mid_plan_neither_loses_nor_repeats_a_step(
     assert "start A:2" in before and "end A:2" not in before  # really killed mid-step
     assert int(redis_client.xpending(names.commands, "robot-agent")["pending"]) == 1  # A, unacknowledged
 
-    second = _spawn_agent(cfg, redis_url, log_key)
+    second = _spawn_agent(cfg, redis_url, log_key, stderr)
     try:
         wait_for(lambda: _outcome(redis_client, names, "A") and _outcome(redis_client, names, "B"), timeout=30,
                  what="both commands resolved after restart")
     finally:
-        _stop(second)
+        code = _stop(second)
+    assert code == 0, stderr.read_text()  # SIGTERM is a clean shutdown
     log = [x.decode() for x in redis_client.lrange(log_key, 0, -1)]
     starts = [line for line in log if line.startswith("start ")]
     assert len(starts) == len(set(starts)), f"a step ran twice: {starts}"  # nothing repeated
