@@ -22,6 +22,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import redis
@@ -79,6 +80,28 @@ return out
 """
 
 
+class Backoff:
+    """Exponential reconnect delays: initial, 2x, 4x ... capped at ``max_s``; :meth:`reset` after success.
+
+    Waits go through ``wait`` (an Event's ``wait``), so :meth:`Agent.stop` cuts a long wait short.
+    """
+
+    def __init__(self, initial_s: float, max_s: float, wait: Callable[[float], Any]) -> None:
+        self.initial_s, self.max_s, self._wait = initial_s, max_s, wait
+        self.current = initial_s
+        self.delays: list[float] = []  # the recent waits, for logs and tests (bounded)
+
+    def reset(self) -> None:
+        self.current = self.initial_s
+
+    def sleep(self) -> float:
+        delay = self.current
+        self.delays = [*self.delays[-49:], delay]
+        self._wait(delay)
+        self.current = min(self.current * 2, self.max_s)
+        return delay
+
+
 class LinkLost(Exception):
     """Raised inside the agent when a publisher or the guard found the Redis link broken."""
 
@@ -131,6 +154,7 @@ class Agent:
         self.names = config.names
         self.link = LinkState()
         self._stop = threading.Event()
+        self.backoff = Backoff(config.reconnect_initial_s, config.reconnect_max_s, self._stop.wait)
         self._busy = False
         self._stopped_for_outage = False
         self.r = make_client(config)
@@ -214,24 +238,22 @@ class Agent:
     def run(self) -> None:
         """:meth:`start` (waiting with backoff while Redis is unreachable, as when the robot PC boots
         before Redis), then :meth:`run_forever`, then :meth:`close`."""
-        backoff = self.config.reconnect_initial_s
         try:
             while not self._stop.is_set():
                 try:
                     self.start()
                     break
                 except (redis.ConnectionError, redis.TimeoutError) as exc:
-                    log.warning("redis not reachable at start (%s); retrying in %.2fs", exc, backoff)
+                    log.warning("redis not reachable at start (%s); retrying in %.2fs", exc, self.backoff.current)
                     self.r.connection_pool.disconnect()
-                    self._stop.wait(backoff)
-                    backoff = min(backoff * 2, self.config.reconnect_max_s)
+                    self.backoff.sleep()
+            self.backoff.reset()
             self.run_forever()
         finally:
             self.close()
 
     def run_forever(self) -> None:
         """Process commands until :meth:`stop`; a lost link -> safe_stop, reconnect with backoff, recover."""
-        backoff = self.config.reconnect_initial_s
         needs_setup = False
         detail = LINK_LOST_DETAIL
         while not self._stop.is_set():
@@ -239,14 +261,13 @@ class Agent:
                 if needs_setup:
                     self._setup(detail, fresh_inbox=False)
                     needs_setup = False
-                    backoff = self.config.reconnect_initial_s
+                    self.backoff.reset()
                     log.info("reconnected to redis")
                 self.run_once()
             except (redis.ConnectionError, redis.TimeoutError, LinkLost) as exc:
                 self._on_outage(str(exc) or type(exc).__name__)
                 needs_setup, detail = True, LINK_LOST_DETAIL
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, self.config.reconnect_max_s)
+                self.backoff.sleep()
             except Exception:
                 # A bug (ours or a runner's) must not leave the arm moving or the daemon dead. Stop the arm;
                 # the setup path then reports whatever command was in flight (it is still pending) as
@@ -254,8 +275,7 @@ class Agent:
                 log.exception("unexpected error in the agent loop")
                 self._safe_stop("agent error")
                 needs_setup, detail = True, AGENT_ERROR_DETAIL
-                self._stop.wait(backoff)
-                backoff = min(backoff * 2, self.config.reconnect_max_s)
+                self.backoff.sleep()
 
     def _on_outage(self, why: str) -> None:
         self.link.mark_lost(why)

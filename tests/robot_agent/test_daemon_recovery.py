@@ -264,6 +264,9 @@ def test_agent_waits_for_redis_and_recovers_after_it_dies(
     assert not thread.is_alive()
     starts = [line for line in runner.log if line.startswith("start ")]
     assert starts == ["start p1:0", "start p1:1", "start p2:0"]  # p1 was not resumed
+    # Retries while Redis was away backed off exponentially from 0.05 s, capped at reconnect_max_s (0.2 s).
+    delays = agent.backoff.delays
+    assert len(delays) >= 4 and delays[:3] == [0.05, 0.1, 0.2] and max(delays) == 0.2
     assert len(runner.safe_stops) == 1  # one outage, one safe stop, however many reconnect attempts
 
 
