@@ -55,6 +55,11 @@ def rotation_error(R: np.ndarray, R_target: np.ndarray) -> np.ndarray:
     return np.asarray(pin.log3(R_target @ R.T))
 
 
+def exp3(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (exp map)."""
+    return np.asarray(pin.exp3(np.asarray(w, dtype=float)))
+
+
 def pose_error(p: np.ndarray, R: np.ndarray, p_target: np.ndarray, R_target: np.ndarray) -> np.ndarray:
     """6-vector [dp; dtheta] in the world frame from the current pose to the target."""
     return np.concatenate([p_target - p, rotation_error(R, R_target)])
@@ -183,6 +188,11 @@ class ArmKinematics:
                 best = res
         assert best is not None
         return best
+
+    def solve_from(self, p_target: np.ndarray, R_target: np.ndarray, q0: np.ndarray, frame: str | None = None
+                   ) -> IkResult:
+        """IK from q0 only (no restarts): stays on q0's branch, for continuation along a path."""
+        return self._solve(p_target, R_target, q0, frame)
 
     def _solve(self, p_target: np.ndarray, R_target: np.ndarray, q0: np.ndarray, frame: str | None) -> IkResult:
         cfg = self.config

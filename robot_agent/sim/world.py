@@ -214,6 +214,12 @@ class SimWorld:
             point = self.world_to_patient(point)
         return point, normal
 
+    def ray_to_skin(self, origin: np.ndarray, direction: np.ndarray) -> float:
+        """Distance from a world point along a unit direction to the skin (inf when the ray misses)."""
+        dist = mujoco.mj_ray(self.model, self.data, np.asarray(origin, dtype=float),
+                             np.asarray(direction, dtype=float), self._ray_group, 1, -1, self._ray_geomid)
+        return float("inf") if dist < 0 else float(dist)
+
     def distance_to_skin(self) -> float:
         """Distance from the probe tip along its axis to the skin (inf if the ray misses; <0 unused)."""
         p, R = self.tcp_pose()
