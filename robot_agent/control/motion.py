@@ -167,7 +167,7 @@ class MotionController:
         self.samples: list[CycleSample] = []
         self.cycle_wall_s: list[float] = []
         dt_ratio = self.config.dt / world.timestep
-        self.steps_per_cycle = int(round(dt_ratio))
+        self.steps_per_cycle = round(dt_ratio)
         if self.steps_per_cycle < 1 or abs(dt_ratio - self.steps_per_cycle) > 1e-6:
             raise ValueError("the control period must be a whole number of physics steps")
         self.q_cmd = world.q
@@ -282,10 +282,10 @@ class MotionController:
                 sigma = float(np.clip(sigma_max, sigma - step, min(sigma + step, 1.0)))
                 sigma = max(sigma, 0.0)
                 tau = min(traj.duration, tau + sigma * self.dt)
-                idx = n - 1 if tau >= traj.duration else min(n - 1, int(round(tau / self.dt)))
+                idx = n - 1 if tau >= traj.duration else min(n - 1, round(tau / self.dt))
                 held = self._decide(self._cycle(traj.q[idx], kind))
                 if idx == n - 1 and not held:
-                    return None
+                    return
 
         return self._run(kind, body)
 
@@ -295,7 +295,7 @@ class MotionController:
         sigma = 1.0
         frame = self.world.tcp_site
         for ahead in (0.0, 0.5 * self.config.lookahead_s, self.config.lookahead_s):
-            idx = min(len(traj.t) - 1, int(round((tau + ahead) / self.dt)))
+            idx = min(len(traj.t) - 1, round((tau + ahead) / self.dt))
             q, dq = traj.q[idx], traj.dq[idx]
             p, R, J = self.kin.fk_and_jacobian(q, frame)
             speed = float(np.linalg.norm(J[:3] @ dq))
@@ -416,7 +416,7 @@ class MotionController:
         if probe_x is None:
             probe_x = path.points[-1] - path.points[0]
         probe_x = np.asarray(probe_x, dtype=float)
-        frame_every = max(1, int(round(cfg.control_rate_hz / cfg.frame_hook_hz)))
+        frame_every = max(1, round(cfg.control_rate_hz / cfg.frame_hook_hz))
         self._in_contact_phase = True
 
         def body(_: list[CycleSample]) -> None:
@@ -441,7 +441,7 @@ class MotionController:
                     self.limiter.kick()
                 if s >= path.length - 1e-9 and v <= 1e-6 and not held:
                     self._scan_frame = (point, normal, probe_x)
-                    return None
+                    return
 
         return self._run("scan", body)
 
@@ -461,7 +461,6 @@ class MotionController:
                 else:
                     q = self.q_cmd
                 self._decide(self._cycle(q, "hold"))
-            return None
 
         return self._run("hold", body)
 
@@ -498,7 +497,7 @@ class MotionController:
                 Ru = exp3(u * w_total) @ R
                 held = self._decide(self._cycle(self._ik_track(p0 + float(d[0]) * direction, Ru), phase))
                 if otg.finished and not held:
-                    return None
+                    return
 
         return self._run(phase, body)
 

@@ -302,8 +302,8 @@ def _arm_xml(config: CellConfig) -> str:
 def _rack_xml(config: CellConfig) -> str:
     """A post with one slot per probe; the parked probe's head geom is visible when it is not mounted."""
     rx, ry, rz = config.rack_pos
-    parts = [f'<geom name="rack_post" type="cylinder" size="0.02 {rz / 2:.6g}" pos="{rx} {ry} {rz / 2:.6g}" '
-             'contype="0" conaffinity="0" rgba="0.4 0.4 0.4 1"/>']
+    parts = [(f'<geom name="rack_post" type="cylinder" size="0.02 {rz / 2:.6g}" pos="{rx} {ry} {rz / 2:.6g}" '
+              'contype="0" conaffinity="0" rgba="0.4 0.4 0.4 1"/>')]
     for i, k in enumerate(PROBE_KINDS):
         sx = rx + (-0.06 if i == 0 else 0.06)
         length = config.probes[k].length_m

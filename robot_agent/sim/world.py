@@ -13,8 +13,12 @@ centre, ``anatomy``) differ by a translation, see :mod:`robot_agent.sim.cell`.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Self
+
+# Rendering (sim.camera) needs the GL backend chosen before mujoco is first imported; EGL works headless.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import numpy as np
@@ -249,7 +253,7 @@ class SimWorld:
         """Drop the MuJoCo objects (renderers are closed by their owners, see sim.camera)."""
         self._closed = True
 
-    def __enter__(self) -> SimWorld:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
