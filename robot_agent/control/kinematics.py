@@ -111,6 +111,7 @@ class ArmKinematics:
         self.upper = np.array(self.model.upperPositionLimit, dtype=float)
         self._frames: dict[str, int] = {}
         self.tcp_frame = tip_site(PROBE_KINDS[0])
+        self.last_track_error_m = 0.0
 
     def frame_id(self, frame: str) -> int:
         if frame not in self._frames:
@@ -157,6 +158,8 @@ class ArmKinematics:
             err = pose_error(p, R, p_target, R_target)
             dq = dls_step(J * w[:, None], err * w, cfg.damping)
             q = self.clamp(q + dq)
+        #: Position error before the last iteration: how far the command lags the target (workspace edge).
+        self.last_track_error_m = float(np.linalg.norm(err[:3]))
         return q
 
     def ik(self, p_target: np.ndarray, R_target: np.ndarray, q0: np.ndarray, frame: str | None = None,
@@ -175,7 +178,7 @@ class ArmKinematics:
                 span = np.minimum(self.upper - self.lower, 2 * np.pi)
                 centre = np.clip(seeds[0], self.lower, self.upper)
                 seeds.append(self.clamp(centre + rng.uniform(-0.5, 0.5, self.nq) * span * 0.6))
-            res = self._solve(p_target, R_target, seeds[attempt], frame)
+            res = self._prefer_wrist_with_margin(self._solve(p_target, R_target, seeds[attempt], frame), frame)
             if res.success:
                 if best is None or not best.success or (
                         np.linalg.norm(res.q - q0) < np.linalg.norm(best.q - q0)):
@@ -187,6 +190,38 @@ class ArmKinematics:
             elif best is None or (not best.success and res.position_error_m < best.position_error_m):
                 best = res
         assert best is not None
+        return best
+
+    def joint_margin(self, q: np.ndarray) -> float:
+        """Smallest distance of any joint to its limit (rad)."""
+        return float(np.min(np.minimum(q - self.lower, self.upper - q)))
+
+    def _prefer_wrist_with_margin(self, res: IkResult, frame: str | None) -> IkResult:
+        """Of the two wrist branches of a spherical wrist (q4 +- pi, -q5, q6 +- pi: the same pose), keep
+        the one farther from the joint limits, so a path started here has room to move."""
+        if not res.success:
+            return res
+        def wrist_margin(q: np.ndarray) -> float:  # the flip changes only joints 4-6
+            return float(np.min(np.minimum(q[3:] - self.lower[3:], self.upper[3:] - q[3:])))
+
+        best, best_margin = res, wrist_margin(res.q)
+        p0, R0 = self.fk(res.q, frame)
+        for s4 in (np.pi, -np.pi):
+            for s6 in (np.pi, -np.pi):
+                q = res.q.copy()
+                q[3] += s4
+                q[4] = -q[4]
+                q[5] += s6
+                if np.any(q < self.lower + self.config.joint_margin_rad) or np.any(
+                        q > self.upper - self.config.joint_margin_rad):
+                    continue
+                p, R = self.fk(q, frame)
+                if np.linalg.norm(p - p0) > 1e-9 or np.linalg.norm(rotation_error(R, R0)) > 1e-9:
+                    continue
+                margin = wrist_margin(q)
+                if margin > best_margin + 1e-6:
+                    best, best_margin = IkResult(q, True, res.position_error_m, res.rotation_error_rad,
+                                                 res.iterations), margin
         return best
 
     def solve_from(self, p_target: np.ndarray, R_target: np.ndarray, q0: np.ndarray, frame: str | None = None

@@ -55,6 +55,12 @@ class MotionConfig(BaseModel):
     hover_heights_m: tuple[float, ...] = (0.08, 0.06, 0.04, 0.02)
     #: The IK branch is chosen at this depth into the skin (about the set-point press).
     ik_press_depth_m: float = 0.006
+    #: The hover pose is found by walking the IK up from the pressed pose in this many steps, each
+    #: allowed to move a joint at most this much (a larger jump means another branch).
+    ik_continuation_steps: int = 8
+    #: IK branches (solutions of the pressed pose) tried before the hover is declared unreachable.
+    hover_branch_attempts: int = 6
+    ik_continuation_max_jump_rad: float = 0.4
     #: Joint moves are slowed to this fraction of the safety speed limits (near the skin and elsewhere)
     #: where the commanded probe is within near-patient distance + margin, looking ahead lookahead_s.
     near_patient_speed_fraction: float = 0.7
@@ -74,6 +80,10 @@ class MotionConfig(BaseModel):
     retract_max_jerk_m_s3: float = 3.0
     scan_max_speed_m_s: float = 0.03
     scan_acceleration_m_s2: float = 0.05
+    #: A scan must start where the probe is (after approach): penetration plus tracking slack.
+    scan_start_tolerance_m: float = 0.02
+    #: Per-cycle IK may lag its target by at most this much before the motion is stopped.
+    tracking_tolerance_m: float = 0.003
     #: After an ABORT the command is frozen; keep cycling (safety still checked) until the arm is at rest.
     stop_velocity_tolerance_m_s: float = 5e-4
     stop_max_cycles: int = 50
@@ -320,7 +330,13 @@ class MotionController:
         return point + offset * R[:, 2], R
 
     def _ik_track(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
-        return self.kin.track_step(self.q_cmd, p, R, iterations=self.config.ik_iterations_per_cycle)
+        """Per-cycle DLS step; a target the arm cannot follow (workspace edge) is a protective stop, not
+        a silent drift that would press on a different spot than planned."""
+        q = self.kin.track_step(self.q_cmd, p, R, iterations=self.config.ik_iterations_per_cycle)
+        if self.kin.last_track_error_m > self.config.tracking_tolerance_m:
+            raise ProtectiveStop(f"the path leaves the reachable workspace at {np.round(p, 3)} "
+                                 f"({self.kin.last_track_error_m * 1000:.1f} mm behind)")
+        return q
 
     # ------------------------------------------------------------------ approach
     def approach(self, point: np.ndarray, normal: np.ndarray, probe_x: np.ndarray | None = None,
@@ -389,33 +405,58 @@ class MotionController:
         # Solve the pressed pose first (with restarts) and continue from it, so the hover, the descent and
         # the scan start share one elbow/wrist branch that really reaches the skin.
         R_skin = probe_orientation(normal, probe_x)
-        pressed = self.kin.ik(point + cfg.ik_press_depth_m * R_skin[:, 2], R_skin, self.q_cmd)
-        if not pressed.success:
-            raise ValueError(f"skin point {np.round(point, 3)} is out of reach with the probe normal to it")
+        p_pressed = point + cfg.ik_press_depth_m * R_skin[:, 2]
         up = np.array([0.0, 0.0, 1.0])
-        for h in cfg.hover_heights_m:
-            for n in (up, normal):
-                R = probe_orientation(n, probe_x)
-                p = point + (cfg.approach_height_m + h) * n
-                sol = self.kin.solve_from(p, R, pressed.q)
-                if sol.success:
-                    return p, R, sol.q
+        rng = np.random.default_rng(0)
+        reached = False
+        for attempt in range(cfg.hover_branch_attempts):
+            pressed = self.kin.ik(p_pressed, R_skin, self.q_cmd if attempt == 0 else self.kin.clamp(
+                rng.uniform(self.kin.lower, self.kin.upper)), rng=rng)
+            if not pressed.success:
+                continue
+            reached = True
+            for h in cfg.hover_heights_m:
+                for n in (up, normal):
+                    R = probe_orientation(n, probe_x)
+                    p = point + (cfg.approach_height_m + h) * n
+                    q = self._continue_ik(p_pressed, R_skin, p, R, pressed.q)
+                    if q is not None:
+                        return p, R, q
+        if not reached:
+            raise ValueError(f"skin point {np.round(point, 3)} is out of reach with the probe normal to it")
         raise ValueError(f"no reachable hover pose above {np.round(point, 3)}")
+
+    def _continue_ik(self, p0: np.ndarray, R0: np.ndarray, p1: np.ndarray, R1: np.ndarray, q0: np.ndarray
+                     ) -> np.ndarray | None:
+        """Walk the IK from (p0, R0) at q0 to (p1, R1) in small steps; None if it fails or changes branch."""
+        cfg = self.config
+        w = rotation_error(R0, R1)
+        q = q0
+        for u in np.linspace(0.0, 1.0, cfg.ik_continuation_steps + 1)[1:]:
+            sol = self.kin.solve_from(p0 + u * (p1 - p0), exp3(u * w) @ R0, q)
+            if not sol.success or np.abs(sol.q - q).max() > cfg.ik_continuation_max_jump_rad:
+                return None
+            q = sol.q
+        return q
 
     # ------------------------------------------------------------------ scan
     def scan(self, path_points: np.ndarray, path_normals: np.ndarray, speed: float,
              probe_x: np.ndarray | None = None) -> MotionResult:
         """Follow the skin path at ``speed`` under axial admittance; call after :meth:`approach`.
 
-        ``probe_x``: where the probe face's long axis points (default: along the sweep, start to end).
+        ``probe_x``: where the probe face's long axis points (default: as the approach left it; pass the
+        same ``probe_x`` to :meth:`approach`).
         HOLD pauses the progress along the path while the force loop keeps the contact force.
         """
         cfg = self.config
         speed = float(np.clip(speed, 0.0, cfg.scan_max_speed_m_s))
         path = _PathInterpolator(path_points, smooth_normals(path_normals, 0))
-        if probe_x is None:
-            probe_x = path.points[-1] - path.points[0]
-        probe_x = np.asarray(probe_x, dtype=float)
+        tip, R_now = self.world.tcp_pose()
+        if np.linalg.norm(tip - path.points[0]) > cfg.scan_start_tolerance_m:
+            raise ValueError(f"the probe is {np.linalg.norm(tip - path.points[0]) * 1000:.0f} mm from the path "
+                             "start; approach it first")
+        # Default: keep the face orientation the approach set, so the first scan cycle does not twist.
+        probe_x = R_now[:, 0] if probe_x is None else np.asarray(probe_x, dtype=float)
         frame_every = max(1, round(cfg.control_rate_hz / cfg.frame_hook_hz))
         self._in_contact_phase = True
 

@@ -123,7 +123,7 @@ class CellConfig(BaseModel):
     )
     mounted_probe: ProbeKind = "curvilinear"
     #: Rack beside the table: position of the rack post top (world frame).
-    rack_pos: tuple[float, float, float] = (-0.30, 0.40, 0.90)
+    rack_pos: tuple[float, float, float] = (-0.16, 0.40, 0.90)
     # --- skin contact (soft tissue ~0.5-1.5 N/mm) ---
     #: Direct solref (-stiffness, -damping) of the constraint reference acceleration (see module doc).
     #: Measured: (-175, -25) gives 1.0 N/mm of force per mm of penetration at every arm configuration

@@ -114,8 +114,12 @@ def test_setpoint_change_ramps(scanned: tuple[MotionController, ScriptedGuard]) 
 def test_hold_pauses_scan_and_keeps_force() -> None:
     guard = ScriptedGuard(setpoint_n=5.0, hold_cycles=(400, 900))
     mc, points, normals = controller(guard)
+    frames: list[float] = []
+    mc.on_frame = lambda world, t: frames.append(t)
     mc.approach(points[0], normals[0])
+    assert not frames  # imaging is only driven during scans
     assert mc.scan(points, normals, SCAN_SPEED).status == "done"
+    assert len(frames) > 20 and np.diff(frames).mean() == pytest.approx(0.1, abs=0.005)
     scan = [s for s in mc.samples if s.phase == "scan"]
     held = scan[500:900]  # well inside the hold (the path speed decelerates first)
     pos = np.array([s.tcp_pose[:3] for s in held])
