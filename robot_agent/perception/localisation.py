@@ -66,6 +66,8 @@ class LocalisationConfig(BaseModel):
     landmark_clear_m: float = 0.04
     occluded_confidence: float = 0.5
     rim_px: int = 4
+    #: Height above the table at which an occluder's ray is taken to meet the body.
+    occluded_skin_height_m: float = 0.1
     #: The trunk begins where the body is one piece this many slices in a row.
     trunk_slices: int = 3
     #: Midline fit: slice centres further than this from the line are occluded edges, not the midline.
@@ -141,6 +143,14 @@ class CameraModel:
         k = np.asarray(k, float)
         return cls(width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]),
                    np.asarray(rotation, float).reshape(3, 3), np.asarray(position, float).reshape(3))
+
+    @classmethod
+    def from_opencv(cls, k: np.ndarray, width: int, height: int, position: np.ndarray,
+                    rotation_cv: np.ndarray) -> CameraModel:
+        """From a 3x3 K and a pose in the OpenCV optical convention (x right, y down, z forward), as
+        ``robot_agent.sim.camera.intrinsics`` / ``camera_pose`` give them."""
+        r_gl = np.asarray(rotation_cv, float).reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        return cls.from_intrinsics(k, width, height, r_gl, position)
 
     @classmethod
     def from_mujoco(cls, model: object, data: object, camera: str, width: int, height: int) -> CameraModel:
@@ -366,7 +376,11 @@ def find_body(rgb: np.ndarray, depth: np.ndarray, camera: CameraModel,
     # (The shaded rim of the body, too dark to pass as skin, is not an occluder: a ring is left out.)
     rim = cv2.dilate(body.astype(np.uint8), np.ones((2 * cfg.rim_px + 1,) * 2, np.uint8)).astype(bool)
     occluder = (above > cfg.min_height_above_table) & ~skin & ~rim
-    occ_xy = pts[..., :2][occluder].astype(np.float64)
+    # What an occluder hides lies further down its camera ray: follow each ray to skin height.
+    occ = pts[occluder].astype(np.float64)
+    cam_c = camera.position
+    scale = (table_z + cfg.occluded_skin_height_m - cam_c[2]) / np.minimum(occ[:, 2] - cam_c[2], -1e-6)
+    occ_xy = cam_c[:2] + (occ[:, :2] - cam_c[:2]) * scale[:, None]
     occ_s, occ_t = (occ_xy - mean) @ axis, (occ_xy - mean) @ across
     near_body = np.abs(occ_t) < 1.2 * max(half_w, 0.05)
     hidden = [bool(np.any(near_body & (np.abs(occ_s - ls) < cfg.landmark_clear_m))) for ls in (crotch_s, vertex_s)]
