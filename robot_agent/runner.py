@@ -140,12 +140,17 @@ class SimRunner:
 
     def render_rgbd(self) -> tuple[Any, Any, Any]:
         """The overhead camera's RGB-D frame and its camera model (renderer created once, reused)."""
-        from robot_agent.sim.camera import OverheadCamera
+        from robot_agent.perception.localisation import CameraModel
+        from robot_agent.sim.camera import RgbdCamera
+        from robot_agent.sim.cell import CAMERA_NAME
 
+        exam = self.settings.exam
         if self._renderer is None:
-            exam = self.settings.exam
-            self._renderer = OverheadCamera(self.world, exam.camera_width, exam.camera_height)
-        return self._renderer.capture()
+            self._renderer = RgbdCamera(self.world, exam.camera_width, exam.camera_height)
+        rgb, depth = self._renderer.render()
+        camera = CameraModel.from_mujoco(self.world.model, self.world.data, CAMERA_NAME, exam.camera_width,
+                                         exam.camera_height)
+        return rgb, depth, camera
 
     def close(self) -> None:
         if self._renderer is not None:

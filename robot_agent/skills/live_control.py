@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from robot_agent.skills.context import SkillContext, SkillError
+from shared.streams import ControlEnvelope
 
 #: While interrupted, the probe holds in slices this long so control is re-read between them.
 HOLD_SLICE_S = 0.1
@@ -58,6 +59,8 @@ def decrease_force(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
 
 def emergency_stop(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     """Halt and latch; the runner stops the arm where it is (no retract) and refuses motion until reset."""
-    if ctx.guard is not None and hasattr(ctx.guard, "latch_estop"):
-        ctx.guard.latch_estop("emergency_stop step")
+    ctx.motion.hold(0.0)  # nothing is commanded beyond this cycle
+    if ctx.guard is not None and hasattr(ctx.guard, "apply"):
+        # The same path as an e-stop on the control stream, so the latch is persisted and survives restarts.
+        ctx.guard.apply(ControlEnvelope(robot_id=ctx.robot_id, action="estop", reason="emergency_stop step"))
     return {"halted": True, "latched": bool(getattr(ctx.guard, "estopped", False))}

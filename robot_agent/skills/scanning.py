@@ -12,9 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from robot_agent.control.cycle import CycleSample
 from robot_agent.skills.context import SkillContext, SkillError
-from robot_agent.skills.state import ScanTarget
+from robot_agent.skills.state import KeyFrame, ScanTarget
 
 #: Rest this long at the best view so the force settles and a steady frame is formed.
 VIEW_SETTLE_S = 0.3
@@ -36,12 +35,12 @@ def require_target(ctx: SkillContext, api: str) -> ScanTarget:
     return target
 
 
-def _force_summary(samples: list[CycleSample]) -> dict[str, float]:
-    touching = [s for s in samples if s.in_contact]
-    if not touching:
+def _force_summary(log: list[tuple[float, float, float]]) -> dict[str, float]:
+    """Force figures of the in-contact cycles ``(t, force, set-point)`` the guard logged during a motion."""
+    if not log:
         return {"force_mean_n": 0.0, "force_rmse_n": 0.0, "force_max_n": 0.0}
-    f = np.array([s.contact_force_n for s in touching])
-    sp = np.array([s.setpoint_n for s in touching])
+    arr = np.array(log)
+    f, sp = arr[:, 1], arr[:, 2]
     return {"force_mean_n": round(float(f.mean()), 3), "force_rmse_n": round(float(np.sqrt(np.mean((f - sp) ** 2))), 3),
             "force_max_n": round(float(f.max()), 3)}
 
@@ -57,10 +56,12 @@ def execute_robot(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     ctx.moved(motion.approach(points[0], normals[0], probe_x))
     imaging.views = []
     imaging.tracking = (target.organ, None)
+    logged = len(ctx.state.force_log)
     try:
-        swept = ctx.moved(motion.scan(points, normals, ctx.settings.exam.scan_speed_m_s, probe_x))
+        ctx.moved(motion.scan(points, normals, ctx.settings.exam.scan_speed_m_s, probe_x))
     finally:
         imaging.tracking = None
+    sweep_force = _force_summary(ctx.state.force_log[logged:])
     views = list(imaging.views)
     best = max(views, key=lambda v: v.area_mm2) if views else None
     if best is None or best.area_mm2 <= 0.0:
@@ -73,6 +74,8 @@ def execute_robot(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
         ctx.moved(motion.scan(points[back], normals[back], ctx.settings.exam.scan_speed_m_s, probe_x))
     ctx.moved(motion.hold(VIEW_SETTLE_S))
     frame = imaging.capture(world)
+    ctx.state.key_frames.append(KeyFrame(imaging.latest_id or "", world.time, frame.image,
+                                         contact_force_n=frame.force_n))
     ctx.state.scanned = True
     hold_until = ctx.state.breath_hold_until
     return {
@@ -84,7 +87,7 @@ def execute_robot(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
         "in_contact": bool(frame.contact),
         "image_quality": round(float(frame.quality), 3),
         "within_breath_hold": None if hold_until is None else bool(world.time <= hold_until),
-        **_force_summary(swept.samples),
+        **sweep_force,
     }
 
 
@@ -105,26 +108,29 @@ def track_vessel(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     course /= np.linalg.norm(course)
     offsets: list[float] = []
     lost = 0
-    shift = np.zeros(3)
-    start, _ = world.tcp_pose()
-    remaining = float(np.dot(points[-1] - start, course))
+    # Start exactly where the sweep left the probe resting (its commanded skin point and normal), so the
+    # first command continues the last one; each step then starts where the previous one ended.
+    here, here_normal = points[target.view_index], target.path_normals[target.view_index]
+    remaining = float(np.dot(points[-1] - here, course))
     steps = max(1, int(np.ceil(remaining / TRACK_STEP_M)))
     for k in range(steps):
         frame = imaging.capture(world)
         seg = segment_frame(frame, organ)
-        p, R = world.tcp_pose()
+        _, R = world.tcp_pose()
+        correction = 0.0
         if seg.found and seg.centroid_px is not None:
             lateral_m = frame.col_lateral_mm(seg.centroid_px[1]) / 1000.0
             offsets.append(abs(lateral_m) * 1000.0)
             correction = float(np.clip(lateral_m, -TRACK_MAX_CORRECTION_M, TRACK_MAX_CORRECTION_M))
-            shift = shift + correction * R[:, 0]
         else:
             lost += 1
-        a = start + shift + k * TRACK_STEP_M * course
-        b = start + shift + min((k + 1) * TRACK_STEP_M, remaining) * course
-        seg_pts, seg_nrm = [], []
-        for u in np.linspace(0.0, 1.0, 5):
-            xy = (1 - u) * a + u * b
+        # One step further along the vessel, drifting sideways by the correction over the step (a jump
+        # sideways would exceed the speed limit near the patient).
+        step = min(TRACK_STEP_M, remaining - k * TRACK_STEP_M)
+        b = here + step * course + correction * R[:, 0]
+        seg_pts, seg_nrm = [here], [here_normal]
+        for u in np.linspace(0.0, 1.0, 5)[1:]:
+            xy = (1 - u) * here + u * b
             try:
                 sp, sn = world.skin_surface(float(xy[0]), float(xy[1]), frame="world")
             except ValueError:
@@ -132,6 +138,7 @@ def track_vessel(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
             seg_pts.append(sp)
             seg_nrm.append(sn)
         ctx.moved(motion.scan(np.array(seg_pts), np.array(seg_nrm), ctx.settings.exam.scan_speed_m_s, R[:, 0]))
+        here, here_normal = seg_pts[-1], seg_nrm[-1]
     if not offsets:
         raise SkillError(f"track_vessel: the {organ} lumen was not found in any frame")
     return {
