@@ -16,6 +16,10 @@ What a sonographer does on looking at the patient, done with OpenCV on the depth
    them (``ATLAS``, constants in this file). The skin height there is read back from the depth cloud, and
    the scan path runs along the body axis or across it, centred on that point.
 
+5. Occlusion: the arm standing over a landmark (followed down its camera rays to skin height) sets
+   ``BodyModel.landmark_hidden`` and halves the confidence; the estimate may then be off by a few
+   centimetres, so a caller should park the arm clear of the landmarks and look again.
+
 The atlas fractions are body proportions, not positions: they were set once for the phantom's
 proportions (a small adult), like a clinician's "two finger-breadths below the costal margin" rules,
 and the estimator never reads ``anatomy.ORGANS``; tests compare its output with them.
