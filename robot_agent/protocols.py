@@ -7,10 +7,9 @@ before anything moves, exactly like the planner's.
 
 from __future__ import annotations
 
+from robot_agent.sim import anatomy
 from shared.api_graph import ApiCall, ApiGraph
 from shared.plan import Plan, chain_edges, ensure_valid
-
-from robot_agent.sim import anatomy
 
 #: Which department reads the report of each organ's examination.
 DEPARTMENT = {

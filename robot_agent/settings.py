@@ -46,6 +46,9 @@ class ExamSettings(BaseModel):
     #: Camera render size for localisation (same field of view at any size).
     camera_width: int = Field(default=320, ge=64, le=1280)
     camera_height: int = Field(default=240, ge=48, le=960)
+    #: Linear-array Doppler beam steering (degrees): a vessel parallel to the skin is at 90 degrees to an
+    #: unsteered beam and shows no Doppler shift; sonographers steer ~20 degrees (or heel-toe the probe).
+    doppler_steer_deg: float = Field(default=20.0, ge=0, le=30)
     #: Key frames kept per exam (the best-scoring ones go into the report).
     max_key_frames: int = Field(default=12, ge=1, le=200)
     #: Simulated time the patient is given to take a position or hold their breath is bounded by this.

@@ -44,6 +44,10 @@ class CycleDecision:
     #: New contact-force set-point request (N), or None to keep the current one; the controller ramps
     #: to it smoothly and clamps it to its configured range.
     setpoint_n: float | None = None
+    #: A relative change of the set-point (N, + presses harder), applied to the controller's current
+    #: target. Live force commands are relative ("a bit harder"); only the controller knows its clamp
+    #: range, so it, not the guard, turns them into an absolute target.
+    setpoint_delta_n: float | None = None
     reason: str = ""
 
 

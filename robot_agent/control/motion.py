@@ -208,6 +208,8 @@ class MotionController:
         decision = self.guard.on_cycle(sample) if consult_guard else CycleDecision()
         if decision.setpoint_n is not None:
             self.admittance.request_setpoint(decision.setpoint_n)
+        if decision.setpoint_delta_n:
+            self.admittance.request_setpoint(self.admittance.state.target_n + decision.setpoint_delta_n)
         self.cycle_wall_s.append(self.clock() - t0)
         self._last_sample = sample
         return decision

@@ -100,8 +100,8 @@ class ControlGuard:
     - ``estop`` -> ABORT, latched: the agent ends the plan (remaining steps skipped), calls safe_stop and
       refuses motion until :meth:`~robot_agent.daemon.agent.Agent.reset_estop` clears the latch; a
       ``continue`` does *not* clear an e-stop;
-    - ``increase_force`` / ``decrease_force`` -> a new set-point request (relative ``delta_n``, applied to
-      the last requested set-point, so two quick requests add up); the controller clamps and ramps;
+    - ``increase_force`` / ``decrease_force`` -> a relative set-point change (``delta_n``); requests read on
+      one cycle add up, and the controller applies the sum to its own target, clamps and ramps;
     - a lost Redis link -> ABORT, so the agent can stop safely and reconnect.
 
     Every sample is forwarded to the telemetry publisher first, so motion loops publish nothing themselves.
@@ -124,7 +124,6 @@ class ControlGuard:
         self.estopped = False
         self.estop_reason = ""
         self._pending_delta = 0.0
-        self._target: float | None = None
         self.abort_reason: str | None = None
         self.cycles = 0
         self.applied: list[ControlEnvelope] = []  # bounded by _APPLIED_KEEP, for tests and diagnostics
@@ -134,7 +133,6 @@ class ControlGuard:
     def begin_plan(self) -> None:
         """Forget the previous plan's force requests (the controller starts each plan from its default)."""
         self._pending_delta = 0.0
-        self._target = None
 
     def request_abort(self, reason: str) -> None:
         """ABORT every cycle from now on (agent shutdown); not an e-stop, so nothing is latched in Redis."""
@@ -197,18 +195,15 @@ class ControlGuard:
             self._telemetry.add_cycle(sample)
         if self._clock() - self._last_poll >= self._poll_interval_s:
             self.poll()
-        setpoint: float | None = None
+        delta: float | None = None
         if self._pending_delta:
-            base = self._target if self._target is not None else float(sample.setpoint_n)
-            self._target = max(0.0, base + self._pending_delta)
-            self._pending_delta = 0.0
-            setpoint = self._target
+            delta, self._pending_delta = self._pending_delta, 0.0
         if self._link.lost:
-            return CycleDecision(Verdict.ABORT, setpoint, f"redis link lost: {self._link.reason}")
+            return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=f"redis link lost: {self._link.reason}")
         if self.estopped:
-            return CycleDecision(Verdict.ABORT, setpoint, f"e-stop: {self.estop_reason}")
+            return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=f"e-stop: {self.estop_reason}")
         if self.abort_reason is not None:
-            return CycleDecision(Verdict.ABORT, setpoint, self.abort_reason)
+            return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=self.abort_reason)
         if self.held:
-            return CycleDecision(Verdict.HOLD, setpoint, "interrupted by operator")
-        return CycleDecision(Verdict.RUN, setpoint)
+            return CycleDecision(Verdict.HOLD, setpoint_delta_n=delta, reason="interrupted by operator")
+        return CycleDecision(Verdict.RUN, setpoint_delta_n=delta)

@@ -13,12 +13,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from robot_agent.perception.doppler import DopplerSimulator
+from robot_agent.perception.doppler import DopplerConfig, DopplerSimulator
 from robot_agent.perception.segmentation import dice, measure, segment_frame
 from robot_agent.sim import anatomy
 from robot_agent.sim.ultrasound import UltrasoundFrame
 from robot_agent.skills.context import SkillContext, SkillError
-from robot_agent.skills.scanning import require_target
 from robot_agent.skills.state import KeyFrame
 
 #: Doppler is acquired over about one cardiac cycle.
@@ -99,21 +98,26 @@ def doppler_scan(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     mode = str(args.get("mode", "color"))
     if not ctx.world.in_contact():
         raise SkillError("doppler_scan: the probe is not on the skin (execute_robot first)")
-    if organ.vessel:
-        target = require_target(ctx, "doppler_scan")
-        i = target.view_index
-        p, n = target.path_points[i], target.path_normals[i]
+    target = ctx.state.target
+    along = None
+    if organ.vessel and target is not None and target.rest_point is not None:
+        # Blood flows along the vessel: across the beam (a transverse view) Doppler sees nothing. Lift,
+        # turn the array along the vessel above the same point, and descend again.
         along = target.path_points[-1] - target.path_points[0]
-        # Turn the array along the vessel: lift, re-orient above the same point, descend again.
-        ctx.moved(ctx.motion.approach(p, n, along / np.linalg.norm(along)))
+        ctx.moved(ctx.motion.approach(target.rest_point, target.rest_normal, along / np.linalg.norm(along)))
     ctx.moved(ctx.motion.hold(DOPPLER_ACQUIRE_S))
     frame = _live_frame(ctx, "doppler_scan")
-    result = DopplerSimulator().scan(frame, organ, mode, t=ctx.world.time)  # type: ignore[arg-type]
+    doppler = DopplerSimulator(DopplerConfig(steer_deg=ctx.settings.exam.doppler_steer_deg))
+    result = doppler.scan(frame, organ, mode, t=ctx.world.time)  # type: ignore[arg-type]
     key = _keep(ctx, frame)
     ctx.state.doppler = {"organ": organ.key, "mode": mode, "measurements": dict(result.measurements),
                          "insonation_deg": result.insonation_deg, "warnings": list(result.warnings),
                          "frame_id": key.frame_id}
     ctx.state.doppler_image = result.image
+    if along is not None and target is not None:
+        # Back to the transverse view the following steps (segment, measure) expect.
+        across = np.cross(target.rest_normal, along)
+        ctx.moved(ctx.motion.approach(target.rest_point, target.rest_normal, across / np.linalg.norm(across)))
     flow = bool(np.isfinite(result.velocity_map).any())
     return {"organ": organ.key, "mode": mode, "flow_detected": flow,
             "insonation_deg": round(float(result.insonation_deg), 1),

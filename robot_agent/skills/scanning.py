@@ -20,6 +20,11 @@ VIEW_SETTLE_S = 0.3
 #: Vessel tracking moves this far between image-based corrections, and corrects at most this much.
 TRACK_STEP_M = 0.01
 TRACK_MAX_CORRECTION_M = 0.006
+#: Before following the vessel, the probe is first centred on it in place (a few sideways moves) until
+#: the lumen is within this distance of the image's centre line.
+CENTRE_TOLERANCE_M = 0.002
+CENTRE_MAX_MOVES = 4
+CENTRE_MAX_CORRECTION_M = 0.01
 
 
 def _across(normal: np.ndarray, sweep: np.ndarray) -> np.ndarray:
@@ -69,6 +74,7 @@ def execute_robot(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
         raise SkillError(f"execute_robot: the {target.organ} did not show in any frame of the sweep")
     index = int(np.argmin(np.linalg.norm(points - best.tcp_position, axis=1)))
     target.view_index = index
+    target.rest_point, target.rest_normal = points[index], normals[index]
     back = slice(len(points) - 1, index - 1 if index > 0 else None, -1)
     if len(points) - 1 - index >= 2:
         ctx.moved(motion.scan(points[back], normals[back], ctx.settings.exam.scan_speed_m_s, probe_x))
@@ -109,42 +115,63 @@ def track_vessel(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     offsets: list[float] = []
     lost = 0
     # Start exactly where the sweep left the probe resting (its commanded skin point and normal), so the
-    # first command continues the last one; each step then starts where the previous one ended.
-    here, here_normal = points[target.view_index], target.path_normals[target.view_index]
-    remaining = float(np.dot(points[-1] - here, course))
-    steps = max(1, int(np.ceil(remaining / TRACK_STEP_M)))
-    for k in range(steps):
+    # first command continues the last one; each move then starts where the previous one ended.
+    here = target.rest_point if target.rest_point is not None else points[target.view_index]
+    here_normal = target.rest_normal if target.rest_normal is not None else target.path_normals[target.view_index]
+
+    def lumen_offset() -> float | None:
+        """Sideways distance (m, along the probe's array) from the image centre line to the lumen."""
+        nonlocal lost
         frame = imaging.capture(world)
         seg = segment_frame(frame, organ)
-        _, R = world.tcp_pose()
-        correction = 0.0
-        if seg.found and seg.centroid_px is not None:
-            lateral_m = frame.col_lateral_mm(seg.centroid_px[1]) / 1000.0
-            offsets.append(abs(lateral_m) * 1000.0)
-            correction = float(np.clip(lateral_m, -TRACK_MAX_CORRECTION_M, TRACK_MAX_CORRECTION_M))
-        else:
+        if not (seg.found and seg.centroid_px is not None):
             lost += 1
-        # One step further along the vessel, drifting sideways by the correction over the step (a jump
-        # sideways would exceed the speed limit near the patient).
-        step = min(TRACK_STEP_M, remaining - k * TRACK_STEP_M)
-        b = here + step * course + correction * R[:, 0]
-        seg_pts, seg_nrm = [here], [here_normal]
+            return None
+        lateral = frame.col_lateral_mm(seg.centroid_px[1]) / 1000.0
+        offsets.append(abs(lateral) * 1000.0)
+        return lateral
+
+    def move(advance_m: float, sideways_m: float) -> None:
+        """Slide on the skin from ``here``: along the vessel and sideways (a jump would break the speed
+        limit near the patient, so the sideways part is spread over the move)."""
+        nonlocal here, here_normal
+        _, R = world.tcp_pose()
+        b = here + advance_m * course + sideways_m * R[:, 0]
+        pts, nrm = [here], [here_normal]
         for u in np.linspace(0.0, 1.0, 5)[1:]:
             xy = (1 - u) * here + u * b
             try:
                 sp, sn = world.skin_surface(float(xy[0]), float(xy[1]), frame="world")
             except ValueError:
                 raise SkillError("track_vessel: the vessel's course leaves the body") from None
-            seg_pts.append(sp)
-            seg_nrm.append(sn)
-        ctx.moved(motion.scan(np.array(seg_pts), np.array(seg_nrm), ctx.settings.exam.scan_speed_m_s, R[:, 0]))
-        here, here_normal = seg_pts[-1], seg_nrm[-1]
+            pts.append(sp)
+            nrm.append(sn)
+        ctx.moved(motion.scan(np.array(pts), np.array(nrm), ctx.settings.exam.scan_speed_m_s, R[:, 0]))
+        here, here_normal = pts[-1], nrm[-1]
+
+    for _ in range(CENTRE_MAX_MOVES):
+        lateral = lumen_offset()
+        if lateral is None or abs(lateral) <= CENTRE_TOLERANCE_M:
+            break
+        move(0.0, float(np.clip(lateral, -CENTRE_MAX_CORRECTION_M, CENTRE_MAX_CORRECTION_M)))
+    centred_mm = offsets[-1] if offsets else None
+    remaining = float(np.dot(points[-1] - here, course))
+    steps = max(1, int(np.ceil(remaining / TRACK_STEP_M)))
+    for k in range(steps):
+        lateral = lumen_offset()
+        correction = 0.0 if lateral is None else float(np.clip(lateral, -TRACK_MAX_CORRECTION_M,
+                                                                       TRACK_MAX_CORRECTION_M))
+        move(min(TRACK_STEP_M, remaining - k * TRACK_STEP_M), correction)
+    lumen_offset()
+    target.rest_point, target.rest_normal = here, here_normal
     if not offsets:
         raise SkillError(f"track_vessel: the {organ} lumen was not found in any frame")
     return {
         "organ": target.organ_key,
         "steps": steps,
         "lost_frames": lost,
+        "offset_after_centring_mm": None if centred_mm is None else round(centred_mm, 2),
+        "final_offset_mm": round(offsets[-1], 2) if offsets else None,
         "mean_abs_offset_mm": round(float(np.mean(offsets)), 2),
         "max_abs_offset_mm": round(float(np.max(offsets)), 2),
     }

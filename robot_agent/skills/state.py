@@ -26,6 +26,9 @@ class ScanTarget:
     path_points: np.ndarray  # (n, 3) skin points
     path_normals: np.ndarray  # (n, 3) inward unit normals (the probe axis)
     view_index: int  # the path point with the best view of the organ, where the probe rests after a sweep
+    #: The skin point and normal the probe rests at now (the best view; after vessel tracking, its end).
+    rest_point: np.ndarray | None = None
+    rest_normal: np.ndarray | None = None
     localisation: dict[str, Any] = field(default_factory=dict)  # estimate vs truth, for reports and benches
 
 

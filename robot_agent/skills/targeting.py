@@ -29,7 +29,7 @@ def detect_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     exam = ctx.settings.exam
     start, end = np.asarray(estimate.path_start), np.asarray(estimate.path_end)
     length = float(np.linalg.norm(end[:2] - start[:2]))
-    n = max(3, int(round(length * exam.path_points_per_m)) + 1)
+    n = max(3, round(length * exam.path_points_per_m) + 1)
     points, normals = [], []
     for u in np.linspace(0.0, 1.0, n):
         xy = (1 - u) * start[:2] + u * end[:2]

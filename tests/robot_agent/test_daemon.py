@@ -318,7 +318,7 @@ def test_force_changes_become_setpoint_requests(
         send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "force")
         wait_for(lambda: _outcome(redis_client, stream_names, "force"), what="outcome")
     requests = [(n, sp) for _tag, n, _v, sp in runner.decisions if sp is not None]
-    assert requests == [(2, 8.5), (5, 8.0)]  # both increases on one cycle, relative to 5 N; then -0.5
+    assert requests == [(2, 3.5), (5, -0.5)]  # both increases read on one cycle add up; then -0.5
     assert all(v is Verdict.RUN for _t, _n, v, _s in runner.decisions)
     completed = [e for e in events(redis_client, stream_names, "force") if e.status == "completed"]
     assert completed[0].result["setpoint_n"] == 8.0

@@ -123,9 +123,9 @@ class FakeRunner:
         done, n, t = 0, 0, 0.0
         while done < self.cycles:
             decision = ctx.guard.on_cycle(sample(t, self.setpoint))
-            if decision.setpoint_n is not None:
-                self.setpoint = min(decision.setpoint_n, 20.0)  # the "controller" clamps
-            self.decisions.append((tag, n, decision.verdict, decision.setpoint_n))
+            if decision.setpoint_delta_n:
+                self.setpoint = min(self.setpoint + decision.setpoint_delta_n, 20.0)  # the "controller" clamps
+            self.decisions.append((tag, n, decision.verdict, decision.setpoint_delta_n))
             if self.hook is not None:
                 self.hook(ctx, n, decision)
             n += 1
