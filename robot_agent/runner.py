@@ -134,6 +134,8 @@ class SimRunner:
             return StepOutcome("interrupted", str(exc))
         except ProtectiveStop as exc:
             return StepOutcome("failed", f"protective stop: {exc.reason}; the probe was retracted")
+        except ValueError as exc:  # the motion planner found a pose out of reach: nothing moved towards it
+            return StepOutcome("failed", f"{api}: cannot plan the motion: {exc}")
         finally:
             self.motion.guard = AlwaysRun(keep=False)
         return StepOutcome("completed", "", result)

@@ -49,6 +49,9 @@ class ExamSettings(BaseModel):
     #: Linear-array Doppler beam steering (degrees): a vessel parallel to the skin is at 90 degrees to an
     #: unsteered beam and shows no Doppler shift; sonographers steer ~20 degrees (or heel-toe the probe).
     doppler_steer_deg: float = Field(default=20.0, ge=0, le=30)
+    #: ... and tilt the probe heel-toe along the vessel by this much, so that steering plus tilt bring
+    #: the beam-to-flow angle under the 60 degrees angle correction needs (90 - 20 - 15 = 55).
+    doppler_tilt_deg: float = Field(default=15.0, ge=0, le=25)
     #: Key frames kept per exam (the best-scoring ones go into the report).
     max_key_frames: int = Field(default=12, ge=1, le=200)
     #: Simulated time the patient is given to take a position or hold their breath is bounded by this.

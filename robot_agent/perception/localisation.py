@@ -111,7 +111,7 @@ ATLAS: dict[str, AtlasEntry] = {
     "spleen_left": AtlasEntry(0.559, -0.644, "along", 0.08),
     "kidney_right": AtlasEntry(0.399, 0.483, "along", 0.09),
     "kidney_left": AtlasEntry(0.423, -0.483, "along", 0.09),
-    "pancreas": AtlasEntry(0.436, -0.064, "across", 0.10),
+    "pancreas": AtlasEntry(0.436, -0.064, "along", 0.06),
     "bladder": AtlasEntry(0.115, 0.0, "across", 0.08),
     "femoral_artery_right": AtlasEntry(-0.058, 0.515, "along", 0.06),
     "femoral_artery_left": AtlasEntry(-0.058, -0.515, "along", 0.06),

@@ -91,8 +91,10 @@ ORGANS: tuple[Organ, ...] = (
           "curvilinear", 18.0, _X, 0.09),
     Organ("kidney", "left", "torso", (0.09, -0.075, 0.065), (0.05, 0.025, 0.03), 0.45, False, False,
           "curvilinear", 18.0, _X, 0.09),
+    # Swept cranio-caudally (along x) with the array across the body, as in the standard transverse
+    # epigastric view that shows the gland's long axis in one image.
     Organ("pancreas", "midline", "torso", (0.10, -0.01, 0.115), (0.02, 0.07, 0.012), 0.65, False, False,
-          "curvilinear", 14.0, _Y, 0.10),
+          "curvilinear", 14.0, _X, 0.06),
     Organ("bladder", "midline", "pelvis", (-0.16, 0.0, 0.11), (0.04, 0.045, 0.035), 0.02, True, False,
           "curvilinear", 12.0, _Y, 0.08),
     Organ("femoral_artery", "right", "thigh_right", (-0.30, 0.08, 0.13), (0.05, 0.004, 0.004), 0.03, True,
@@ -103,13 +105,16 @@ ORGANS: tuple[Organ, ...] = (
 
 #: Echogenicity of tissue that is not one of the organs (fat, muscle): the image background.
 SOFT_TISSUE_ECHOGENICITY = 0.35
-#: Paired organs are scanned on the robot's side unless a request names the other.
+#: Paired organs are scanned on the robot's side unless a request names the other ...
 DEFAULT_SIDE: Literal["right", "left"] = "right"
+#: ... except where this cell's arm cannot reach that side: the right kidney lies under the arm's base,
+#: inside its inner workspace limit (elbow at its joint limit), so "kidney" means the left one here.
+DEFAULT_SIDE_BY_ORGAN: dict[str, Literal["right", "left"]] = {"kidney": "left"}
 
 
 def organ(name: str, side: str | None = None) -> Organ:
     """The organ of that graph name (and side for paired organs); KeyError names the choices."""
-    want = side or DEFAULT_SIDE
+    want = side or DEFAULT_SIDE_BY_ORGAN.get(name, DEFAULT_SIDE)
     matches = [o for o in ORGANS if o.name == name]
     if not matches:
         raise KeyError(f"unknown organ {name!r}; known: {sorted({o.name for o in ORGANS})}")

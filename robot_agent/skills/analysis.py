@@ -104,7 +104,11 @@ def doppler_scan(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
         # Blood flows along the vessel: across the beam (a transverse view) Doppler sees nothing. Lift,
         # turn the array along the vessel above the same point, and descend again.
         along = target.path_points[-1] - target.path_points[0]
-        ctx.moved(ctx.motion.approach(target.rest_point, target.rest_normal, along / np.linalg.norm(along)))
+        along = along / np.linalg.norm(along)
+        tilt = np.radians(ctx.settings.exam.doppler_tilt_deg)
+        # The beam (-normal) leans the same way as the steered Doppler beam (+array), so the angles add.
+        heel_toe = np.cos(tilt) * target.rest_normal - np.sin(tilt) * along
+        ctx.moved(ctx.motion.approach(target.rest_point, heel_toe / np.linalg.norm(heel_toe), along))
     ctx.moved(ctx.motion.hold(DOPPLER_ACQUIRE_S))
     frame = _live_frame(ctx, "doppler_scan")
     doppler = DopplerSimulator(DopplerConfig(steer_deg=ctx.settings.exam.doppler_steer_deg))

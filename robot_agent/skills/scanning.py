@@ -12,9 +12,15 @@ from typing import Any
 
 import numpy as np
 
+from robot_agent.control.kinematics import probe_orientation
 from robot_agent.skills.context import SkillContext, SkillError
 from robot_agent.skills.state import KeyFrame, ScanTarget
 
+#: A sweep is checked at this many path points before it starts, and needs this much room to the joint
+#: limits and this smallest singular value of the Jacobian at each (m or rad per rad).
+PATH_CHECKS = 9
+MIN_JOINT_MARGIN_RAD = 0.05
+MIN_SINGULAR_VALUE = 0.02
 #: Rest this long at the best view so the force settles and a steady frame is formed.
 VIEW_SETTLE_S = 0.3
 #: Vessel tracking moves this far between image-based corrections, and corrects at most this much.
@@ -31,6 +37,44 @@ def _across(normal: np.ndarray, sweep: np.ndarray) -> np.ndarray:
     """The probe's array direction for a transverse sweep: in the skin plane, across the sweep."""
     across = np.cross(normal, sweep)
     return across / max(float(np.linalg.norm(across)), 1e-12)
+
+
+def _reachable(ctx: SkillContext, points: np.ndarray, normals: np.ndarray, probe_x: np.ndarray) -> bool:
+    """Whether the arm can follow the whole path pressed into the skin on one configuration, away from
+    singularities and joint limits (checked with IK only: nothing moves). Near a singularity the per-cycle
+    IK lags and then catches up fast, which the speed limit near the patient rightly trips on."""
+    kin = ctx.motion.kin
+    depth = ctx.motion.config.ik_press_depth_m
+    q = ctx.world.q
+    checks = np.unique(np.linspace(0, len(points) - 1, PATH_CHECKS).round().astype(int))
+    for n, i in enumerate(checks):
+        R = probe_orientation(normals[i], probe_x)
+        target = points[i] + depth * R[:, 2]
+        sol = kin.ik(target, R, q) if n == 0 else kin.solve_from(target, R, q)
+        if not sol.success or kin.joint_margin(sol.q) < MIN_JOINT_MARGIN_RAD:
+            return False
+        if np.linalg.svd(kin.jacobian(sol.q), compute_uv=False)[-1] < MIN_SINGULAR_VALUE:
+            return False
+        q = sol.q
+    try:  # the joint move ends above the start point; it must exist on the same arm configuration
+        ctx.motion._hover_pose(points[0], normals[0], probe_x)
+    except ValueError:
+        return False
+    return True
+
+
+def plan_sweep(ctx: SkillContext, points: np.ndarray, normals: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(points, normals, probe_x) of a sweep the arm can finish: across the path (cross-sections) if it
+    can, else along it, started from whichever end it reaches; refused before any motion otherwise."""
+    for pts, nrm in ((points, normals), (points[::-1], normals[::-1])):
+        sweep = pts[-1] - pts[0]
+        middle = nrm[len(nrm) // 2]
+        for probe_x in (_across(middle, sweep), sweep / max(float(np.linalg.norm(sweep)), 1e-12)):
+            if _reachable(ctx, pts, nrm, probe_x):
+                return pts, nrm, probe_x
+    raise SkillError("execute_robot: the planned path is out of the arm's reach with the probe normal to the "
+                     "skin")
 
 
 def require_target(ctx: SkillContext, api: str) -> ScanTarget:
@@ -54,9 +98,8 @@ def execute_robot(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     """Sweep the planned path in contact, then rest at the best view of the organ."""
     target = require_target(ctx, "execute_robot")
     motion, imaging, world = ctx.motion, ctx.imaging, ctx.world
-    points, normals = target.path_points, target.path_normals
-    sweep = points[-1] - points[0]
-    probe_x = _across(normals[len(normals) // 2], sweep)
+    points, normals, probe_x = plan_sweep(ctx, target.path_points, target.path_normals)
+    target.path_points, target.path_normals = points, normals
     t0 = world.time
     ctx.moved(motion.approach(points[0], normals[0], probe_x))
     imaging.views = []
