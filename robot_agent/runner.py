@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -79,6 +80,7 @@ class SimRunner:
             on_frame=self.imaging.on_frame, keep_samples=False)
         self.imaging.force_n = lambda: self.motion.admittance.force_n
         self._renderer: Any = None
+        self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render")
         self._halted = False
 
     # ------------------------------------------------------------------ StepRunner
@@ -141,7 +143,14 @@ class SimRunner:
         return StepOutcome("completed", "", result)
 
     def render_rgbd(self) -> tuple[Any, Any, Any]:
-        """The overhead camera's RGB-D frame and its camera model (renderer created once, reused)."""
+        """The overhead camera's RGB-D frame and its camera model.
+
+        A GL context is current in one thread only, and the daemon may run steps on any thread; so one
+        renderer lives on one dedicated render thread for the runner's life, and frames are asked of it.
+        """
+        return self._render_thread.submit(self._render_on_thread).result()
+
+    def _render_on_thread(self) -> tuple[Any, Any, Any]:
         from robot_agent.perception.localisation import CameraModel
         from robot_agent.sim.camera import RgbdCamera
         from robot_agent.sim.cell import CAMERA_NAME
@@ -154,8 +163,12 @@ class SimRunner:
                                          exam.camera_height)
         return rgb, depth, camera
 
-    def close(self) -> None:
+    def _close_renderer(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    def close(self) -> None:
+        self._render_thread.submit(self._close_renderer).result()
+        self._render_thread.shutdown(wait=True)
         self.world.close()

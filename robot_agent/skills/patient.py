@@ -19,13 +19,19 @@ from robot_agent.skills.context import SkillContext, SkillError
 POSITION_SETTLE_S = 2.0
 
 
-def locate_patient(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
-    """Render the overhead RGB-D camera and find the body, its axis and its landmarks."""
+def look(ctx: SkillContext) -> tuple[Any, Any, Any]:
+    """Render the overhead RGB-D camera and stream its colour image (the operator sees what it saw)."""
     rgb, depth, camera = ctx.render_rgbd()
     if ctx.frames is not None:
         ctx.frames.publish_frame(frame_id=f"{ctx.plan_id}-cam-{ctx.step_index}", source="camera_rgb",
                                  t=ctx.world.time, encoding="jpeg", width=rgb.shape[1], height=rgb.shape[0],
                                  data=encode_jpeg(np.ascontiguousarray(rgb[..., ::-1])))
+    return rgb, depth, camera
+
+
+def locate_patient(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
+    """Render the overhead RGB-D camera and find the body, its axis and its landmarks."""
+    rgb, depth, camera = look(ctx)
     try:
         body = find_body(rgb, depth, camera)
     except PatientNotFoundError as exc:

@@ -10,6 +10,7 @@ from robot_agent.control.motion import smooth_normals
 from robot_agent.perception.localisation import PatientNotFoundError, localise_organs
 from robot_agent.sim import anatomy
 from robot_agent.skills.context import SkillContext, SkillError
+from robot_agent.skills.patient import look
 from robot_agent.skills.state import ScanTarget
 
 
@@ -21,7 +22,7 @@ def detect_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     to report the localisation error.
     """
     organ = anatomy.organ(str(args["organ"]))
-    rgb, depth, camera = ctx.render_rgbd()
+    rgb, depth, camera = look(ctx)
     try:
         estimate = localise_organs(rgb, depth, camera, [organ.key])[organ.key]
     except PatientNotFoundError as exc:
