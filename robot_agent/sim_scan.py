@@ -15,6 +15,7 @@ from typing import Any, Literal
 import numpy as np
 
 from robot_agent.control.cycle import CycleSample
+from robot_agent.plots import plot_force_series
 from robot_agent.protocols import full_exam, sweep_only
 from robot_agent.settings import AgentSettings
 from shared.graph_io import load_shipped_graph
@@ -45,32 +46,11 @@ class FolderFrameSink:
 
 
 def plot_force(samples: list[CycleSample], path: Path, title: str) -> Path:
-    """Measured contact force and set-point against simulated time, contact phases shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Measured contact force and set-point against simulated time, the sweep shaded."""
     t = np.array([s.t for s in samples])
     f = np.array([s.contact_force_n for s in samples])
     sp = np.array([s.setpoint_n if s.in_contact else np.nan for s in samples])
-    fig, ax = plt.subplots(figsize=(9, 3.6), dpi=110)
-    ax.plot(t, f, lw=0.8, label="measured force (filtered)")
-    ax.plot(t, sp, lw=1.2, ls="--", label="set-point (in contact)")
-    scan = np.array([s.phase == "scan" for s in samples])
-    if scan.any():
-        ax.fill_between(t, 0, max(float(np.nanmax(f)), 1.0) * 1.1, where=scan, color="tab:green", alpha=0.08,
-                        label="sweep")
-    ax.set_xlabel("simulated time (s)")
-    ax.set_ylabel("force along the probe axis (N)")
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return plot_force_series(t, f, sp, path, title, shade=np.array([s.phase == "scan" for s in samples]))
 
 
 def run_sim_scan(organ: str, out: Path, *, full: bool = True, setpoint_n: float | None = None,

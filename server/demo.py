@@ -7,13 +7,27 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
+from uuid import uuid4
 
 import httpx
+import redis
 from rich.console import Console
 from rich.panel import Panel
 
 from server.local_redis import ensure_local_redis
 from server.settings import get_settings
+from shared import load_shipped_graph
+from shared.plan import Plan, ensure_valid
+from shared.streams import (
+    CommandEnvelope,
+    ReportEnvelope,
+    StepEventEnvelope,
+    StreamNames,
+    TelemetryBatchEnvelope,
+    decode_entry,
+    encode_entry,
+)
 
 #: One of each kind of request the bedside sees.
 SAMPLES: tuple[tuple[str, str], ...] = (
@@ -24,6 +38,10 @@ SAMPLES: tuple[tuple[str, str], ...] = (
     ("live command", "stop"),
 )
 _STARTUP_S = 300.0  # the first run dequantises the GGUF model (~20 s on 2 cores), later ones take seconds
+#: The simulated robot the demo drives; its streams live under their own prefix so nothing else is touched.
+DEMO_ROBOT = "demo-robot"
+_SCAN_TIMEOUT_S = 600.0
+_AGENT_START_S = 120.0
 
 
 def _free_port() -> int:
@@ -47,7 +65,8 @@ def _wait_healthy(client: httpx.Client, proc: subprocess.Popen) -> dict:
     raise RuntimeError(f"the server did not answer /health within {_STARTUP_S:.0f} s")
 
 
-def _show(console: Console, client: httpx.Client, kind: str, text: str) -> None:
+def _show(console: Console, client: httpx.Client, kind: str, text: str) -> dict | None:
+    """Route, then answer or plan one request; returns a valid robot plan (the /plan response) or None."""
     routed = client.post("/route", json={"text": text}).raise_for_status().json()
     head = (f"[bold]{kind}[/]: {text}\nroute → [cyan]{routed['intent']}[/] "
             f"{routed['scores']} ({routed['method']}, {routed['timings_ms']['route']:.0f} ms)")
@@ -65,7 +84,89 @@ def _show(console: Console, client: httpx.Client, kind: str, text: str) -> None:
         total = sum(plan["timings_ms"].values())
         body = (f"plan ({plan['planner']}, {total:.0f} ms) — {verdict}\n"
                 f"subtasks: {plan['subtasks']}\nsteps:\n{steps}")
+        console.print(Panel(f"{head}\n{body}", expand=False))
+        return plan if plan["valid"] and plan["steps"] and plan["intent"] == "robot" else None
     console.print(Panel(f"{head}\n{body}", expand=False))
+    return None
+
+
+def _start_agent(redis_url: str, prefix: str, log: Path) -> subprocess.Popen:
+    """The robot PC's daemon on the simulated cell, as its own process (as on the real robot PC)."""
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    args = [sys.executable, "-m", "server.cli", "agent", "--robot-id", DEMO_ROBOT, "--redis-url", redis_url,
+            "--prefix", prefix]
+    return subprocess.Popen(args, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+
+
+def _execute(console: Console, r: redis.Redis, names: StreamNames, response: dict, text: str, out: Path) -> bool:
+    """Send a validated plan to the robot's command stream and follow it to its outcome.
+
+    The server-side check runs again here, before XADD (invariant 1); the agent checks it once more.
+    """
+    plan = Plan(plan_id=response["plan_id"], request=text, graph_id=response["graph_id"],
+                subtasks=response["subtasks"], steps=response["steps"], edges=[tuple(e) for e in response["edges"]],
+                planner=response["planner"])
+    ensure_valid(plan, load_shipped_graph(plan.graph_id))
+    deadline = time.monotonic() + _AGENT_START_S
+    while not r.xlen(names.heartbeat):  # the agent's consumer group exists once it beats
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the robot agent sent no heartbeat within {_AGENT_START_S:.0f} s")
+        time.sleep(0.2)
+    key = f"demo-{uuid4().hex[:12]}"
+    r.xadd(names.commands, encode_entry(CommandEnvelope(robot_id=names.robot_id, idempotency_key=key, plan=plan)))
+    console.print(f"[bold]executing[/] plan {plan.plan_id} on the simulated robot (idempotency key {key}) …")
+    last, finished, deadline = "0-0", set(), time.monotonic() + _SCAN_TIMEOUT_S
+    ok = True
+    while len(finished) < len(plan.steps) and time.monotonic() < deadline:
+        for _stream, entries in r.xread({names.events: last}, block=1000) or []:
+            for entry_id, fields in entries:
+                last = entry_id
+                env = decode_entry(fields)
+                if not isinstance(env, StepEventEnvelope) or env.idempotency_key != key:
+                    continue
+                if env.status in ("completed", "failed", "interrupted", "skipped", "rejected"):
+                    finished.add(env.step_index)
+                    ok = ok and env.status == "completed"
+                    colour = "green" if env.status == "completed" else "red"
+                    console.print(f"  step {env.step_index} {env.api}: [{colour}]{env.status}[/] "
+                                  f"{env.detail} {_brief(env.result)}")
+    if len(finished) < len(plan.steps):
+        console.print(f"[red]the robot did not finish within {_SCAN_TIMEOUT_S:.0f} s[/]")
+        return False
+    _show_report(console, r, names, plan, out)
+    return ok
+
+
+def _brief(result: dict) -> str:
+    keep = ("organ", "probe", "localisation_error_m", "force_mean_n", "force_rmse_n", "dice", "department")
+    picked = {k: v for k, v in result.items() if k in keep}
+    return str(picked) if picked else ""
+
+
+def _show_report(console: Console, r: redis.Redis, names: StreamNames, plan: Plan, out: Path) -> None:
+    """The department's report for this plan, and the force-vs-time plot from the telemetry stream."""
+    import numpy as np
+
+    from robot_agent.plots import plot_force_series
+
+    for step in plan.steps:
+        if step.api == "publish_report":
+            for _id, fields in r.xrange(names.reports(step.args["department"])):
+                rep = decode_entry(fields)
+                if isinstance(rep, ReportEnvelope) and rep.plan_id == plan.plan_id:
+                    force = rep.force.model_dump() if rep.force else {}
+                    console.print(Panel("\n".join(rep.findings) + f"\nforce: {force}",
+                                        title=f"report to {rep.department}", expand=False))
+    samples = [s for _id, fields in r.xrange(names.telemetry)
+               for env in [decode_entry(fields)] if isinstance(env, TelemetryBatchEnvelope)
+               and env.plan_id == plan.plan_id for s in env.samples]
+    if samples:
+        t = np.array([s.t for s in samples])
+        force = np.array([-s.force_n[2] for s in samples])
+        touching = force > 0.5
+        path = plot_force_series(t, force, np.where(touching, [s.setpoint_n for s in samples], np.nan),
+                                 out / f"force-{plan.plan_id}.png", f"contact force: {plan.request[:60]}")
+        console.print(f"force plot ({len(samples)} telemetry samples): {path}")
 
 
 def run_demo(port: int = 0) -> int:
@@ -80,21 +181,32 @@ def run_demo(port: int = 0) -> int:
     env = {**os.environ, "USPILOT_PORT": str(port), "USPILOT_HOST": "127.0.0.1"}
     console.print(f"starting the server on http://127.0.0.1:{port} (OpenAPI docs at /docs) …")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env)
+    out = Path("demo-out")
+    out.mkdir(exist_ok=True)
+    names = StreamNames.for_robot(DEMO_ROBOT, prefix=f"uspilot-demo-{uuid4().hex[:6]}")
+    agent = _start_agent(settings.redis_url, names.prefix, out / "agent.log")
+    console.print(f"robot agent {DEMO_ROBOT} started on the simulated cell (log: {out / 'agent.log'})")
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300.0) as client:
             health = _wait_healthy(client, proc)
             console.print(f"server up: {health}")
-            console.print("[dim]Router: the trained hidden-state MLP. Planner and QA: the paper's prompted "
-                          "baselines on the 135M embedded model, until the adapters and LLMEG land.[/]")
-            for kind, text in SAMPLES:
-                _show(console, client, kind, text)
-    except (RuntimeError, httpx.HTTPError) as exc:
+            console.print("[dim]Router: the trained hidden-state MLP. Planner: the trained LLMEG. QA: the base "
+                          "model (adapters next). Robot: the agent daemon on the MuJoCo cell.[/]")
+            plans = [(text, p) for kind, text in SAMPLES if (p := _show(console, client, kind, text))]
+            scans = [(t, p) for t, p in plans if any(s["api"] == "execute_robot" for s in p["steps"])]
+            if scans:
+                text, plan = scans[0]
+                r = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=2, socket_timeout=10)
+                if not _execute(console, r, names, plan, text, out):
+                    return 1
+    except (RuntimeError, httpx.HTTPError, redis.RedisError, ValueError) as exc:
         console.print(f"[red]demo failed: {exc}[/]")
         return 1
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        for p in (proc, agent):
+            p.terminate()
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
     return 0
