@@ -1,4 +1,4 @@
-# USPilot local stack: Redis + the inference server (embedded SmolLM2 on CPU).
+# USPilot local stack: Redis + the inference server (embedded SmolLM2 on CPU) + the robot agent (MuJoCo sim).
 #
 #   docker compose up --build                  # redis + server on http://127.0.0.1:8000
 #   curl -s http://127.0.0.1:8000/health
@@ -59,22 +59,23 @@ services:
       start_period: 120s
     restart: unless-stopped
 
-  # agent:
-  #   # Placeholder: the robot agent daemon (robot_agent/) arrives with the robot-agent issue. It reads
-  #   # plans from the Redis streams and drives the (simulated) force-controlled robot.
-  #   build:
-  #     context: .
-  #     dockerfile: deployments/server.Dockerfile
-  #   image: uspilot-server:local
-  #   command: ["uspilot", "agent"]
-  #   environment:
-  #     USPILOT_REDIS_URL: redis://redis:6379/0
-  #   depends_on:
-  #     redis:
-  #       condition: service_healthy
-  #     server:
-  #       condition: service_healthy
-  #   restart: unless-stopped
+  # The robot PC's daemon on the simulated cell (robot_agent/). It reads plans from the robot's command
+  # stream, re-validates them against the graph, runs them with force control and streams telemetry,
+  # frames and reports back. No torch in this image.
+  agent:
+    build:
+      context: .
+      dockerfile: deployments/agent.Dockerfile
+    image: uspilot-agent:local
+    environment:
+      USPILOT_AGENT_DAEMON__REDIS_URL: redis://redis:6379/0
+      USPILOT_AGENT_DAEMON__ROBOT_ID: robot-1
+    volumes:
+      - exam-data:/data
+    depends_on:
+      redis:
+        condition: service_healthy
+    restart: unless-stopped
 
   # OpenAI-compatible generation server for the production 8B model; only with `--profile gpu`.
   # deployments/compose.gpu.yml points the server at it.
@@ -108,3 +109,4 @@ services:
 volumes:
   model-cache:
   hf-cache:
+  exam-data:
