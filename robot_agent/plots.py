@@ -22,10 +22,13 @@ def plot_force_series(t: np.ndarray, force_n: np.ndarray, setpoint_n: np.ndarray
     if shade is not None and np.any(shade):
         top = max(float(np.nanmax(force_n)) if len(force_n) else 1.0, 1.0) * 1.1
         ax.fill_between(t, 0, top, where=shade, color="tab:green", alpha=0.08, label=shade_label)
+    finite = [v for v in (np.nanmax(force_n) if len(force_n) else 0.0, np.nanmax(setpoint_n)
+                          if np.isfinite(setpoint_n).any() else 0.0) if np.isfinite(v)]
+    ax.set_ylim(min(-1.0, float(np.nanmin(force_n)) if len(force_n) else -1.0), max(finite + [1.0]) * 1.35)
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("force along the probe axis (N)")
     ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.legend(loc="upper left", fontsize=8, ncol=3)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -33,7 +33,7 @@ from shared.streams import (
 SAMPLES: tuple[tuple[str, str], ...] = (
     ("general question", "What is the capital of France?"),
     ("ultrasound question", "Why do I need to drink water before a bladder ultrasound?"),
-    ("scan command", "Scan the patient's liver and send the report to hepatology."),
+    ("scan command", "Scan the patient's thyroid and send the report to endocrinology."),
     ("symptom description", "My upper right belly hurts after fatty meals and my skin looks yellow."),
     ("live command", "stop"),
 )
@@ -42,6 +42,9 @@ _STARTUP_S = 300.0  # the first run dequantises the GGUF model (~20 s on 2 cores
 DEMO_ROBOT = "demo-robot"
 _SCAN_TIMEOUT_S = 600.0
 _AGENT_START_S = 120.0
+#: Above this pressing force the probe counts as on the skin in the plot (inertia of the probe head
+#: reads up to ~0.6 N on the wrist sensor while the arm accelerates in free space).
+_CONTACT_N = 1.0
 
 
 def _free_port() -> int:
@@ -163,7 +166,7 @@ def _show_report(console: Console, r: redis.Redis, names: StreamNames, plan: Pla
     if samples:
         t = np.array([s.t for s in samples])
         force = np.array([-s.force_n[2] for s in samples])
-        touching = force > 0.5
+        touching = force > _CONTACT_N
         path = plot_force_series(t, force, np.where(touching, [s.setpoint_n for s in samples], np.nan),
                                  out / f"force-{plan.plan_id}.png", f"contact force: {plan.request[:60]}")
         console.print(f"force plot ({len(samples)} telemetry samples): {path}")
@@ -183,7 +186,7 @@ def run_demo(port: int = 0) -> int:
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env)
     out = Path("demo-out")
     out.mkdir(exist_ok=True)
-    names = StreamNames.for_robot(DEMO_ROBOT, prefix=f"uspilot-demo-{uuid4().hex[:6]}")
+    names = StreamNames.for_robot(DEMO_ROBOT, prefix="uspilot-demo")  # fixed: runs reuse, never pile up keys
     agent = _start_agent(settings.redis_url, names.prefix, out / "agent.log")
     console.print(f"robot agent {DEMO_ROBOT} started on the simulated cell (log: {out / 'agent.log'})")
     try:
