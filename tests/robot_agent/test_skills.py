@@ -186,3 +186,35 @@ def test_vessel_exam_tracks_the_lumen_and_measures_flow(runner: SimRunner, ultra
     assert flow["measurements"]["peak_systolic_m_s"] == pytest.approx(0.85, abs=0.1)  # the configured PSV
     assert outs["segment_organ"].result["dice"] > 0.8
     assert abs(outs["measure_organ"].result["value"] - 8.0) < 3.0  # an 8 mm artery
+
+
+class OperatorGuard:
+    """The parts of the daemon's guard the live-control steps use: an operator says 'continue' after
+    ``release_after`` cycles, and an e-stop latches."""
+
+    def __init__(self, release_after: int) -> None:
+        self.held, self.estopped, self.cycles, self.release_after = False, False, 0, release_after
+        self.applied: list[str] = []
+
+    def apply(self, env) -> None:  # type: ignore[no-untyped-def]
+        self.applied.append(env.action)
+        self.estopped = self.estopped or env.action == "estop"
+
+    def on_cycle(self, sample: CycleSample) -> CycleDecision:
+        self.cycles += 1
+        if self.held and self.cycles >= self.release_after:
+            self.held = False
+        return CycleDecision(Verdict.HOLD if self.held else Verdict.RUN)
+
+
+def test_interrupt_step_holds_until_continue_and_emergency_stop_latches(runner: SimRunner) -> None:
+    plan_id = _fresh(runner)
+    guard = OperatorGuard(release_after=150)
+    q0 = runner.world.q.copy()
+    out = runner.run_call(plan_id, 0, "interrupt", {}, guard)
+    assert out.status == "completed" and out.result["held"] and out.result["held_s"] >= 0.2
+    assert guard.cycles >= 150 and np.allclose(runner.world.q, q0, atol=1e-3)  # held still, did not move
+    resumed = runner.run_call(plan_id, 1, "continue", {}, guard)
+    assert resumed.status == "completed" and resumed.result == {"resumed": False}
+    stop = runner.run_call(plan_id, 2, "emergency_stop", {}, guard)
+    assert stop.status == "completed" and guard.applied == ["estop"] and stop.result["latched"]
