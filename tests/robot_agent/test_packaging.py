@@ -39,7 +39,7 @@ def test_the_whole_robot_agent_imports_without_torch_or_the_server() -> None:
         "bad = sorted({m.split('.')[0] for m in sys.modules} & {'server', 'torch', 'transformers'})\n"
         "print(bad); sys.exit(1 if bad else 0)\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120,
+    proc = subprocess.run([sys.executable, "-c", code], check=False, cwd=REPO, capture_output=True, text=True, timeout=120,
                           env={"MUJOCO_GL": "egl", "PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
@@ -48,5 +48,5 @@ def test_the_uspilot_command_loads_without_torch_so_the_agent_image_can_run_it()
     code = ("import sys, server.cli\n"
             "bad = sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'transformers', 'fastapi', 'mujoco'})\n"
             "print(bad); sys.exit(1 if bad else 0)\n")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], check=False, cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -15,7 +15,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def _uspilot(*args: str, timeout: float = 600) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    return subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=REPO, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "server.cli", *args], check=False, cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=timeout)
 
 
