@@ -31,7 +31,7 @@ data_app = typer.Typer(help="Datasets: build the Instruction Set and the Questio
 app.add_typer(data_app, name="data")
 
 # The robot PC's commands live with the robot agent; mounted here so one `uspilot` serves both sides.
-from robot_agent import cli as robot_cli  # noqa: E402
+from robot_agent import cli as robot_cli
 
 app.command("agent")(robot_cli.agent)
 app.add_typer(robot_cli.sim_app, name="sim")

@@ -89,6 +89,25 @@ class AnswerSettings(BaseModel):
     answer_tokens: int = Field(default=96, ge=8, le=1024)
 
 
+class ExecutionSettings(BaseModel):
+    """How validated plans reach robots over Redis, and how their progress is followed."""
+
+    #: The robot a request executes on when it names none.
+    default_robot_id: str = "robot-1"
+    #: Plans from /plan are kept this long so /execute can name them by id.
+    plan_ttl_s: int = Field(default=3600, ge=60)
+    #: Session records (which plan went to which robot under which idempotency key) are kept this long.
+    session_ttl_s: int = Field(default=7 * 24 * 3600, ge=60)
+    #: An event stream (SSE) ends after this long even if the plan is still running; the client reconnects.
+    sse_max_s: float = Field(default=600.0, gt=0)
+    #: Each blocking read of the streams behind an SSE connection waits at most this long.
+    sse_block_ms: int = Field(default=1000, ge=10)
+    #: Telemetry batches forwarded to the browser: one in this many (the agent sends ~10 a second).
+    sse_telemetry_every: int = Field(default=2, ge=1)
+    #: A robot whose last heartbeat is older than this is offline: plans are refused, not queued blind.
+    heartbeat_max_age_s: float = Field(default=10.0, gt=0)
+
+
 class Settings(BaseSettings):
     """USPilot inference service settings (env prefix ``USPILOT_``, nested with ``__``)."""
 
@@ -103,6 +122,7 @@ class Settings(BaseSettings):
     router: RouterSettings = Field(default_factory=RouterSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     answer: AnswerSettings = Field(default_factory=AnswerSettings)
+    execution: ExecutionSettings = Field(default_factory=ExecutionSettings)
 
 
 @lru_cache(maxsize=1)

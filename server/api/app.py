@@ -13,7 +13,8 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from server.api import health, understanding
+from server.api import execution, health, understanding
+from server.execution.link import RobotLink
 from server.settings import MAX_REQUEST_CHARS, Settings, get_settings
 
 #: Bodies larger than this are refused before parsing: a 4,000-character request fits many times over.
@@ -30,6 +31,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.settings = settings
         app.state.services = await run_in_threadpool(build_services, settings)
         app.state.redis = aioredis.Redis.from_url(settings.redis_url, socket_connect_timeout=1.0)
+        app.state.link = RobotLink(app.state.redis, app.state.services.graph, settings.redis_prefix,
+                                   settings.execution)
         try:
             yield
         finally:
@@ -49,4 +52,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.include_router(health.router)
     app.include_router(understanding.router)
+    app.include_router(execution.router)
     return app

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 from server.settings import MAX_REQUEST_CHARS
 from shared.plan import Plan
+from shared.streams import ControlAction
 
 
 class TextRequest(BaseModel):
@@ -51,11 +52,87 @@ class CheckedPlan(BaseModel):
     violations: list[Violation]
 
 
+class PlanRequest(TextRequest):
+    """A request in words, optionally executed at once on a robot when its plan is valid."""
+
+    execute: bool = Field(default=False, description="Send the plan to the robot if it is valid. A plan of one "
+                          "live-control API (stop, continue, force change) goes to the control stream instead.")
+    robot_id: str | None = Field(default=None, description="The robot (default: the configured one).")
+
+
+class SessionResponse(BaseModel):
+    session_id: str
+    robot_id: str
+    plan_id: str
+    idempotency_key: str
+    status: str
+    events_url: str
+
+
+class ControlResponse(BaseModel):
+    robot_id: str
+    action: str
+    delta_n: float | None = None
+    command_id: str
+    entry_id: str
+
+
 class PlanResponse(CheckedPlan):
     intent: str
     scores: dict[str, float]
     route_method: str
     timings_ms: dict[str, float]
+    session: SessionResponse | None = Field(default=None, description="With execute: the session it started.")
+    control: ControlResponse | None = Field(default=None,
+                                            description="With execute, for a live command: what was sent.")
+
+
+class ExecuteRequest(BaseModel):
+    """A plan to run: by the id /plan gave it, or the whole plan (it is validated again either way)."""
+
+    plan_id: str | None = Field(default=None, min_length=1, max_length=200)
+    plan: Plan | None = None
+    robot_id: str | None = None
+
+    @model_validator(mode="after")
+    def _one_of(self) -> ExecuteRequest:
+        if (self.plan_id is None) == (self.plan is None):
+            raise ValueError("give exactly one of plan_id or plan")
+        return self
+
+
+class StepState(BaseModel):
+    index: int
+    api: str
+    status: str
+    detail: str = ""
+    result: dict[str, Any] = Field(default_factory=dict)
+
+
+class SessionState(BaseModel):
+    session_id: str
+    robot_id: str
+    plan_id: str
+    idempotency_key: str
+    status: str = Field(description="queued, running, or the agent's outcome: completed, failed, interrupted, "
+                        "estop, rejected")
+    outcome: dict[str, Any] | None = None
+    steps: list[StepState]
+
+
+class ControlRequest(BaseModel):
+    action: ControlAction
+    delta_n: float | None = Field(default=None, gt=0, le=5.0, description="Newtons, for force changes only.")
+    reason: str = Field(default="", max_length=500)
+
+    @model_validator(mode="after")
+    def _delta(self) -> ControlRequest:
+        force = self.action in ("increase_force", "decrease_force")
+        if force and self.delta_n is None:
+            raise ValueError(f"{self.action} needs delta_n (newtons, > 0)")
+        if not force and self.delta_n is not None:
+            raise ValueError(f"{self.action} takes no delta_n")
+        return self
 
 
 class ReplanRequest(BaseModel):

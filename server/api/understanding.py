@@ -9,12 +9,23 @@ import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
+import redis
 from fastapi import APIRouter, Depends, HTTPException, status
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from server.api.deps import get_services, valid_text
-from server.api.schemas import AnswerResponse, PlanResponse, ReplanRequest, ReplanResponse, RouteResponse, TextRequest
+from server.api.execution import LinkDep, robot_errors, session_json, start_session
+from server.api.schemas import (
+    AnswerResponse,
+    PlanRequest,
+    PlanResponse,
+    ReplanRequest,
+    ReplanResponse,
+    RouteResponse,
+    TextRequest,
+)
+from server.execution.link import live_control_action
 from server.planner.llmeg.planner import ReplanError
 from server.services import ReplanUnavailableError, Services, checked_plan_json
 from shared.plan import PlanValidationError
@@ -36,11 +47,32 @@ async def route(body: TextRequest, services: ServicesDep) -> RouteResponse:
 
 
 @router.post("/plan", response_model=PlanResponse,
-             summary="Route a request and, for a command, plan a validated API chain")
-async def plan(body: TextRequest, services: ServicesDep) -> PlanResponse:
+             summary="Route a request and, for a command, plan a validated API chain (and optionally run it)")
+async def plan(body: PlanRequest, services: ServicesDep, link: LinkDep) -> PlanResponse:
     text = valid_text(body.text)
     result = await run_in_threadpool(services.plan, text)
-    return PlanResponse(**result.to_json())
+    out = result.to_json()
+    robot_plan = result.valid and result.plan.intent == "robot" and bool(result.plan.steps)
+    try:
+        if robot_plan:
+            await link.remember_plan(result.plan)  # so POST /execute can name it by id
+    except redis.RedisError:
+        pass  # planning does not need Redis; executing it later will say what is wrong
+    if body.execute and robot_plan:
+        t0 = time.perf_counter()
+        action = live_control_action(result.plan)
+        if action is not None:
+            # A spoken "stop" or "gentler" while a scan runs: the control stream, read every control cycle;
+            # a command plan would wait behind the running one.
+            delta = result.plan.steps[0].args.get("delta_n") if action.endswith("_force") else None
+            try:
+                out["control"] = await link.control(body.robot_id, action, delta, reason=f"request: {text[:200]}")
+            except Exception as exc:
+                raise robot_errors(exc) from exc
+        else:
+            out["session"] = session_json(await start_session(link, result.plan, body.robot_id))
+        out["timings_ms"]["publish"] = round((time.perf_counter() - t0) * 1e3, 1)
+    return PlanResponse(**out)
 
 
 @router.post("/replan", response_model=ReplanResponse,

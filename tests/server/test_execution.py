@@ -1,0 +1,175 @@
+"""Execution over the robot link: the real app, the real Redis, and a real agent on the simulated cell.
+
+A plan posted to /execute (or planned and executed by /plan) reaches the agent's command stream, runs on
+the sim, and its progress comes back through /sessions and the SSE event stream; live commands go to
+the control stream; every refusal is a 4xx/503 with a reason.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Iterator
+from uuid import uuid4
+
+import pytest
+import redis
+from fastapi.testclient import TestClient
+
+from robot_agent.daemon.agent import Agent
+from robot_agent.daemon.config import DaemonConfig
+from robot_agent.runner import SimRunner
+from robot_agent.settings import AgentSettings
+from server.api.app import create_app
+from server.settings import Settings
+from shared.streams import ControlEnvelope, HeartbeatEnvelope, StreamNames, decode_entry, encode_entry
+
+pytestmark = pytest.mark.model
+
+THYROID = [
+    {"api": "change_probe", "args": {"probe": "linear"}},
+    {"api": "detect_organ", "args": {"organ": "thyroid"}},
+    {"api": "execute_robot", "args": {}},
+    {"api": "segment_organ", "args": {"organ": "thyroid"}},
+    {"api": "publish_report", "args": {"department": "endocrinology"}},
+]
+
+
+def _plan(steps: list[dict]) -> dict:
+    return {"request": "scan the thyroid", "graph_id": "ultrasound", "planner": "test", "steps": steps,
+            "edges": [[i, i + 1] for i in range(len(steps) - 1)]}
+
+
+@pytest.fixture(scope="module")
+def prefix(redis_url: str) -> Iterator[str]:
+    p = f"uspilot-test-exec-{uuid4().hex[:8]}"
+    yield p
+    r = redis.Redis.from_url(redis_url)
+    keys = list(r.scan_iter(match=f"{p}:*", count=500))
+    if keys:
+        r.delete(*keys)
+    r.close()
+
+
+@pytest.fixture(scope="module")
+def app_client(settings: Settings, services, prefix: str) -> Iterator[TestClient]:  # type: ignore[no-untyped-def]
+    with TestClient(create_app(settings.model_copy(update={"redis_prefix": prefix}))) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def agent(redis_url: str, prefix: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Agent]:
+    """The robot PC for robot-1: the daemon on a thread with the simulated cell behind it."""
+    base = AgentSettings()
+    settings = base.model_copy(update={"exam": base.exam.model_copy(
+        update={"output_dir": tmp_path_factory.mktemp("exec-exams")})})
+    runner = SimRunner(settings)
+    agent = Agent(DaemonConfig(redis_url=redis_url, stream_prefix=prefix, robot_id="robot-1", block_ms=50,
+                               heartbeat_period_s=0.2), runner)
+    agent.start()
+    thread = threading.Thread(target=agent.run_forever, daemon=True)
+    thread.start()
+    yield agent
+    agent.stop()
+    thread.join(timeout=30)
+    agent.close()
+    runner.close()
+
+
+def _wait_final(client: TestClient, session_id: str, timeout: float = 180.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        state = client.get(f"/sessions/{session_id}").json()
+        if state["status"] not in ("queued", "running"):
+            return state
+        time.sleep(0.2)
+    raise AssertionError(f"session {session_id} did not finish in {timeout} s: {state}")
+
+
+def test_execute_runs_a_plan_on_the_robot_and_streams_its_progress(app_client: TestClient, agent: Agent) -> None:
+    resp = app_client.post("/execute", json={"plan": _plan(THYROID)})
+    assert resp.status_code == 202, resp.text
+    session = resp.json()
+    assert session["robot_id"] == "robot-1" and session["status"] == "queued"
+    state = _wait_final(app_client, session["session_id"])
+    assert state["status"] == "completed", state
+    assert [s["status"] for s in state["steps"]] == ["completed"] * len(THYROID)
+    assert state["steps"][3]["result"]["dice"] > 0.8
+    events: list[tuple[str, dict]] = []
+    with app_client.stream("GET", session["events_url"]) as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        name = None
+        for line in stream.iter_lines():
+            if line.startswith("event: "):
+                name = line[len("event: "):]
+            elif line.startswith("data: "):
+                events.append((name, json.loads(line[len("data: "):])))
+                if name == "end":
+                    break
+    kinds = [k for k, _ in events]
+    assert kinds[-1] == "end" and events[-1][1]["status"] == "completed"
+    steps = [d for k, d in events if k == "step"]
+    assert [(d["step_index"], d["status"]) for d in steps if d["status"] == "completed"] == \
+        [(i, "completed") for i in range(len(THYROID))]
+    forces = [d["force_n"] for k, d in events if k == "telemetry" and d["step_index"] == 2]
+    assert forces and max(forces) > 3.0  # the sweep pressed with ~5 N
+
+
+def test_plan_with_execute_runs_the_spoken_request_end_to_end(app_client: TestClient, agent: Agent) -> None:
+    body = app_client.post("/plan", json={"text": "Scan the patient's thyroid and send the report to endocrinology.",
+                                          "execute": True}).json()
+    assert body["valid"] and body["session"] is not None and body["control"] is None
+    assert "publish" in body["timings_ms"]
+    state = _wait_final(app_client, body["session"]["session_id"])
+    assert state["status"] == "completed", state
+    # The same plan can run again by its id (a second session, a fresh idempotency key).
+    again = app_client.post("/execute", json={"plan_id": body["plan_id"]})
+    assert again.status_code == 202 and again.json()["idempotency_key"] != body["session"]["idempotency_key"]
+    assert _wait_final(app_client, again.json()["session_id"])["status"] == "completed"
+
+
+def test_a_spoken_stop_goes_to_the_control_stream(app_client: TestClient, redis_url: str, prefix: str) -> None:
+    body = app_client.post("/plan", json={"text": "stop", "execute": True, "robot_id": "robot-quiet"}).json()
+    assert [s["api"] for s in body["steps"]] == ["emergency_stop"]
+    assert body["session"] is None and body["control"]["action"] == "estop"
+    r = redis.Redis.from_url(redis_url)
+    entries = r.xrange(StreamNames.for_robot("robot-quiet", prefix=prefix).control)
+    sent = [decode_entry(f) for _i, f in entries]
+    assert len(sent) == 1 and isinstance(sent[0], ControlEnvelope) and sent[0].action == "estop"
+
+
+def test_control_endpoint_validates_and_sends(app_client: TestClient, redis_url: str, prefix: str) -> None:
+    ok = app_client.post("/robots/robot-quiet/control", json={"action": "increase_force", "delta_n": 1.5})
+    assert ok.status_code == 202 and ok.json()["delta_n"] == 1.5
+    r = redis.Redis.from_url(redis_url)
+    last = decode_entry(r.xrevrange(StreamNames.for_robot("robot-quiet", prefix=prefix).control, count=1)[0][1])
+    assert isinstance(last, ControlEnvelope) and last.action == "increase_force" and last.delta_n == 1.5
+    assert app_client.post("/robots/robot-quiet/control", json={"action": "increase_force"}).status_code == 422
+    assert app_client.post("/robots/robot-quiet/control", json={"action": "estop", "delta_n": 1}).status_code == 422
+    assert app_client.post("/robots/robot-quiet/control", json={"action": "fly"}).status_code == 422
+    bad_id = app_client.post("/robots/a:b/control", json={"action": "interrupt"})
+    assert bad_id.status_code == 422 and "robot_id" in bad_id.json()["detail"]
+
+
+def test_execute_refusals_are_4xx_or_503_with_a_reason(
+    app_client: TestClient, agent: Agent, redis_url: str, prefix: str
+) -> None:
+    unknown = app_client.post("/execute", json={"plan_id": "no-such-plan"})
+    assert unknown.status_code == 404 and "no plan" in unknown.json()["detail"]
+    both = app_client.post("/execute", json={"plan_id": "x", "plan": _plan(THYROID)})
+    assert both.status_code == 422
+    broken = _plan([THYROID[2], THYROID[0]])  # execute_robot may not be followed by change_probe
+    bad = app_client.post("/execute", json={"plan": broken})
+    assert bad.status_code == 422 and "may not directly follow" in bad.json()["detail"]
+    offline = app_client.post("/execute", json={"plan": _plan(THYROID), "robot_id": "robot-quiet"})
+    assert offline.status_code == 503 and "offline" in offline.json()["detail"]
+    # A robot that beats but has its e-stop latched refuses motion: 409 until a person resets it.
+    r = redis.Redis.from_url(redis_url)
+    names = StreamNames.for_robot("robot-latched", prefix=prefix)
+    r.xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id="robot-latched", source="agent", seq=0)))
+    r.set(f"{prefix}:robot-latched:estop", json.dumps({"reason": "test"}))
+    latched = app_client.post("/execute", json={"plan": _plan(THYROID), "robot_id": "robot-latched"})
+    assert latched.status_code == 409 and "reset" in latched.json()["detail"]
+    assert r.xlen(names.commands) == 0  # nothing was sent to either robot
+    assert app_client.get("/sessions/nope").status_code == 404
