@@ -1,14 +1,15 @@
-"""The README's main job: a real server on loopback, real Redis, real model, sample requests over HTTP."""
+"""The README's main job: server, robot agent and Redis on loopback; requests in words over HTTP; one scan
+executed on the simulated robot through POST /execute and followed over its event stream (SSE)."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
-from uuid import uuid4
 
 import httpx
 import redis
@@ -17,16 +18,12 @@ from rich.panel import Panel
 
 from server.local_redis import ensure_local_redis
 from server.settings import get_settings
-from shared import load_shipped_graph
-from shared.plan import Plan, ensure_valid
+from shared.plan import Plan
 from shared.streams import (
-    CommandEnvelope,
     ReportEnvelope,
-    StepEventEnvelope,
     StreamNames,
     TelemetryBatchEnvelope,
     decode_entry,
-    encode_entry,
 )
 
 #: One of each kind of request the bedside sees.
@@ -101,43 +98,50 @@ def _start_agent(redis_url: str, prefix: str, log: Path) -> subprocess.Popen:
     return subprocess.Popen(args, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
-def _execute(console: Console, r: redis.Redis, names: StreamNames, response: dict, text: str, out: Path) -> bool:
-    """Send a validated plan to the robot's command stream and follow it to its outcome.
+def _execute(console: Console, client: httpx.Client, r: redis.Redis, names: StreamNames, response: dict,
+             out: Path) -> bool:
+    """Run the plan on the robot through the HTTP API (POST /execute by plan id) and follow its events.
 
-    The server-side check runs again here, before XADD (invariant 1); the agent checks it once more.
+    The server validates the plan again before it puts it on the robot's command stream (invariant 1),
+    and the agent checks it once more before moving.
     """
-    plan = Plan(plan_id=response["plan_id"], request=text, graph_id=response["graph_id"],
-                subtasks=response["subtasks"], steps=response["steps"], edges=[tuple(e) for e in response["edges"]],
-                planner=response["planner"])
-    ensure_valid(plan, load_shipped_graph(plan.graph_id))
     deadline = time.monotonic() + _AGENT_START_S
-    while not r.xlen(names.heartbeat):  # the agent's consumer group exists once it beats
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"the robot agent sent no heartbeat within {_AGENT_START_S:.0f} s")
-        time.sleep(0.2)
-    key = f"demo-{uuid4().hex[:12]}"
-    r.xadd(names.commands, encode_entry(CommandEnvelope(robot_id=names.robot_id, idempotency_key=key, plan=plan)))
-    console.print(f"[bold]executing[/] plan {plan.plan_id} on the simulated robot (idempotency key {key}) …")
-    last, finished, deadline = "0-0", set(), time.monotonic() + _SCAN_TIMEOUT_S
-    ok = True
-    while len(finished) < len(plan.steps) and time.monotonic() < deadline:
-        for _stream, entries in r.xread({names.events: last}, block=1000) or []:
-            for entry_id, fields in entries:
-                last = entry_id
-                env = decode_entry(fields)
-                if not isinstance(env, StepEventEnvelope) or env.idempotency_key != key:
-                    continue
-                if env.status in ("completed", "failed", "interrupted", "skipped", "rejected"):
-                    finished.add(env.step_index)
-                    ok = ok and env.status == "completed"
-                    colour = "green" if env.status == "completed" else "red"
-                    console.print(f"  step {env.step_index} {env.api}: [{colour}]{env.status}[/] "
-                                  f"{env.detail} {_brief(env.result)}")
-    if len(finished) < len(plan.steps):
-        console.print(f"[red]the robot did not finish within {_SCAN_TIMEOUT_S:.0f} s[/]")
+    while True:  # the agent needs a few seconds to load the cell; until its first heartbeat: 503
+        resp = client.post("/execute", json={"plan_id": response["plan_id"], "robot_id": names.robot_id})
+        if resp.status_code != 503 or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    if resp.status_code != 202:
+        console.print(f"[red]/execute refused the plan: {resp.status_code} {resp.json().get('detail')}[/]")
         return False
+    session = resp.json()
+    console.print(f"[bold]executing[/] plan {session['plan_id']} on {session['robot_id']} "
+                  f"(session {session['session_id']}, following {session['events_url']}) …")
+    ok, final = True, None
+    with client.stream("GET", session["events_url"], timeout=_SCAN_TIMEOUT_S) as events:
+        name = None
+        for line in events.iter_lines():
+            if line.startswith("event: "):
+                name = line[len("event: "):]
+                continue
+            if not line.startswith("data: "):
+                continue
+            data = json.loads(line[len("data: "):])
+            if name == "step" and data["status"] in ("completed", "failed", "interrupted", "skipped", "rejected"):
+                ok = ok and data["status"] == "completed"
+                colour = "green" if data["status"] == "completed" else "red"
+                console.print(f"  step {data['step_index']} {data['api']}: [{colour}]{data['status']}[/] "
+                              f"{data['detail']} {_brief(data['result'])}")
+            elif name in ("end", "timeout"):
+                final = data
+                break
+    if final is None or "status" not in final:
+        console.print(f"[red]the robot did not finish within the event stream's time: {final}[/]")
+        return False
+    plan = Plan(plan_id=response["plan_id"], request=response.get("request", ""), graph_id=response["graph_id"],
+                steps=response["steps"], edges=[tuple(e) for e in response["edges"]], planner=response["planner"])
     _show_report(console, r, names, plan, out)
-    return ok
+    return ok and final["status"] == "completed"
 
 
 def _brief(result: dict) -> str:
@@ -181,12 +185,13 @@ def run_demo(port: int = 0) -> int:
         console.print(f"[red]{exc}[/]")
         return 1
     port = port or _free_port()
-    env = {**os.environ, "USPILOT_PORT": str(port), "USPILOT_HOST": "127.0.0.1"}
+    names = StreamNames.for_robot(DEMO_ROBOT, prefix="uspilot-demo")  # fixed: runs reuse, never pile up keys
+    env = {**os.environ, "USPILOT_PORT": str(port), "USPILOT_HOST": "127.0.0.1",
+           "USPILOT_REDIS_PREFIX": names.prefix, "USPILOT_EXECUTION__DEFAULT_ROBOT_ID": DEMO_ROBOT}
     console.print(f"starting the server on http://127.0.0.1:{port} (OpenAPI docs at /docs) …")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env)
     out = Path("demo-out")
     out.mkdir(exist_ok=True)
-    names = StreamNames.for_robot(DEMO_ROBOT, prefix="uspilot-demo")  # fixed: runs reuse, never pile up keys
     agent = _start_agent(settings.redis_url, names.prefix, out / "agent.log")
     console.print(f"robot agent {DEMO_ROBOT} started on the simulated cell (log: {out / 'agent.log'})")
     try:
@@ -200,7 +205,8 @@ def run_demo(port: int = 0) -> int:
             if scans:
                 text, plan = scans[0]
                 r = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=2, socket_timeout=10)
-                if not _execute(console, r, names, plan, text, out):
+                plan["request"] = text
+                if not _execute(console, client, r, names, plan, out):
                     return 1
     except (RuntimeError, httpx.HTTPError, redis.RedisError, ValueError) as exc:
         console.print(f"[red]demo failed: {exc}[/]")
