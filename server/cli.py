@@ -37,6 +37,9 @@ app.command("agent")(robot_cli.agent)
 app.add_typer(robot_cli.sim_app, name="sim")
 bench_app.command("control")(robot_cli.bench_control)
 bench_app.command("redis")(robot_cli.bench_redis)
+from server.loadtest import cli as loadtest_cli  # the load tester (server/loadtest/), light to import
+
+app.command("loadtest")(loadtest_cli.loadtest)
 
 EXIT_BAD_INPUT = 2
 EXIT_UNAVAILABLE = 3
