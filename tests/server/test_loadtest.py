@@ -342,8 +342,8 @@ def test_runner_counts_latency_and_stages(tiny_server: tuple[str, _State]) -> No
     assert min(s.latency_ms for s in result.samples) >= SLEEP_S * 1e3 * 0.9
     assert {"route": 1.0, "select": 2.0} == result.samples[0].timings_ms
     assert "Bearer s3cret" in state.auth
-    # four clients in parallel: the window is well under 20 sequential sleeps
-    assert result.window_s < 20 * SLEEP_S
+    # four clients in parallel: the window is well under the sum of the latencies (sequential would equal it)
+    assert result.window_s < 0.75 * sum(s.latency_ms for s in result.samples) / 1e3
 
 
 def test_runner_error_rate_with_failing_requests(tiny_server: tuple[str, _State]) -> None:
