@@ -9,10 +9,9 @@
 # (Paths in this file resolve against the directory of the first -f file, the repository root.)
 #
 # Limitation: an OpenAI-compatible server exposes text and token log-probabilities, not hidden
-# states. Today's prompted baselines (router label scoring, planner choices, QA generation) use only
-# generate() and score(), so they work through vLLM. The trained hidden-state router and LLMEG's
-# vertex features (later issues) need hidden states from a local model: OpenAICompatibleLLM raises
-# BackendCapabilityError for them. Serving those will need the hf backend on the same GPU host
+# states. The router therefore switches to its zero-shot (prompted) method here; the trained
+# hidden-state router needs the LLM's hidden states from a local model (OpenAICompatibleLLM raises
+# BackendCapabilityError for them). Serving it on a GPU needs the hf backend
 # (deployments/server-gpu.Dockerfile, USPILOT_LLM__BACKEND=hf, the checkpoint mounted at /models)
 # next to, or instead of, vLLM. This override keeps it simple and only switches generation.
 
@@ -22,6 +21,7 @@ services:
       USPILOT_LLM__BACKEND: openai
       USPILOT_LLM__OPENAI_BASE_URL: http://vllm:8000/v1
       USPILOT_LLM__OPENAI_MODEL: meta-llama/Meta-Llama-3-8B-Instruct
+      USPILOT_ROUTER__METHOD: zero-shot
     depends_on:
       vllm:
         condition: service_healthy
