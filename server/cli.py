@@ -38,8 +38,10 @@ app.add_typer(robot_cli.sim_app, name="sim")
 bench_app.command("control")(robot_cli.bench_control)
 bench_app.command("redis")(robot_cli.bench_redis)
 from server.loadtest import cli as loadtest_cli  # the load tester (server/loadtest/), light to import
+from server.security import cli as auth_cli  # noqa: E402
 
 app.command("loadtest")(loadtest_cli.loadtest)
+app.add_typer(auth_cli.auth_app, name="auth")
 
 EXIT_BAD_INPUT = 2
 EXIT_UNAVAILABLE = 3
@@ -140,7 +142,10 @@ def serve(host: Annotated[str | None, typer.Option(help="Bind address (settings:
     from server.settings import get_settings
 
     settings = get_settings()
-    uvicorn.run(create_app(settings), host=host or settings.host, port=port or settings.port, log_level="info")
+    # The app logs every request itself (JSON, with its request id and without the query string, which
+    # may carry an event stream's access token); uvicorn's own access log would repeat it, token and all.
+    uvicorn.run(create_app(settings), host=host or settings.host, port=port or settings.port, log_level="info",
+                access_log=False)
 
 
 @app.command()

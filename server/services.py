@@ -8,6 +8,8 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+from server.batching import BatchedLLM
+from server.batching.batcher import BatchObserver
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.llmeg.checkpoint import CheckpointError, PlannerCheckpoint
 from server.planner.llmeg.features import build_features
@@ -87,6 +89,11 @@ class Services:
     planner: LLMEGPlanner | PromptedPlanner
     qa: BaseModelQA
 
+    def close(self) -> None:
+        """Stop the micro-batcher's worker (the model itself stays loaded for the process)."""
+        if isinstance(self.llm, BatchedLLM):
+            self.llm.close()
+
     def route(self, text: str) -> RouteResult:
         return self.router.route(check_request_text(text))
 
@@ -153,9 +160,15 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
         raise ModelNotAvailableError(f"{exc}; or set USPILOT_PLANNER__METHOD=prompted") from None
 
 
-def build_services(settings: Settings) -> Services:
-    """Load the model (once per process) and the graph, and wire the router, planner and QA to them."""
-    llm = get_backend(settings.llm)
+def build_services(settings: Settings, batch_observer: BatchObserver | None = None) -> Services:
+    """Load the model (once per process) and the graph, and wire the router, planner and QA to them.
+
+    With batching on, every model call goes through one micro-batcher, so concurrent requests share
+    forward passes; ``batch_observer`` hears of each batch (the metrics).
+    """
+    llm: LLMBackend = get_backend(settings.llm)
+    if settings.batching.enabled:
+        llm = BatchedLLM(llm, settings.batching, batch_observer)
     graph = load_shipped_graph(settings.planner.graph)
     return Services(
         settings=settings, llm=llm, graph=graph, router=build_router(settings, llm),

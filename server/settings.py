@@ -11,7 +11,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 #: The bounds of one request's text; the CLI and the HTTP edge both enforce them.
@@ -106,6 +106,50 @@ class ExecutionSettings(BaseModel):
     sse_telemetry_every: int = Field(default=2, ge=1)
     #: A robot whose last heartbeat is older than this is offline: plans are refused, not queued blind.
     heartbeat_max_age_s: float = Field(default=10.0, gt=0)
+    #: How long the server waits (in the background) to time the agent's acknowledgement of a plan.
+    ack_timeout_s: float = Field(default=30.0, gt=0)
+
+
+Role = Literal["viewer", "operator"]
+
+
+class TokenSpec(BaseModel):
+    """One bearer token as configuration holds it: a name for the audit trail, a role, and the token's
+    SHA-256, never the token itself (``uspilot auth token`` makes a new pair)."""
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.@-]+$")
+    role: Role
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+
+class AuthSettings(BaseModel):
+    """Who may call what. A viewer reads sessions and may ask the robot to stop (stopping is never the
+    dangerous direction); an operator may also execute plans and resume or change the force."""
+
+    enabled: bool = True
+    tokens: list[TokenSpec] = Field(default_factory=list)
+
+
+class BatchingSettings(BaseModel):
+    """The micro-batcher in front of the model: concurrent requests share forward passes.
+
+    A request waits at most ``max_wait_ms`` for company, and a batch holds at most ``max_batch``
+    requests, so a lone request pays a few milliseconds and a burst pays one forward instead of many.
+    """
+
+    enabled: bool = True
+    max_batch: int = Field(default=16, ge=1, le=256)
+    max_wait_ms: float = Field(default=4.0, ge=0.0, le=1000.0)
+    #: Requests waiting beyond this are refused with 503 rather than queued without bound.
+    max_queue: int = Field(default=512, ge=1)
+
+
+class AuditSettings(BaseModel):
+    """The append-only audit stream of request, route, plan, approval, execution and outcome."""
+
+    enabled: bool = True
+    #: How often the server looks for the outcomes of the sessions it started, to audit them.
+    outcome_poll_s: float = Field(default=2.0, gt=0)
 
 
 class Settings(BaseSettings):
@@ -117,12 +161,22 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(default=8000, ge=1, le=65535)
     redis_url: str = "redis://127.0.0.1:6379/0"
+    #: A Redis ACL user and its password; they override any user:password in ``redis_url``.
+    redis_username: str | None = None
+    redis_password: SecretStr | None = None
     redis_prefix: str = "uspilot"
+    #: Front-end origins allowed to call the API from a browser (CORS); empty allows none.
+    cors_origins: list[str] = Field(default_factory=list)
+    log_format: Literal["json", "text"] = "json"
+    log_level: str = "INFO"
     llm: LLMSettings = Field(default_factory=LLMSettings)
     router: RouterSettings = Field(default_factory=RouterSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     answer: AnswerSettings = Field(default_factory=AnswerSettings)
     execution: ExecutionSettings = Field(default_factory=ExecutionSettings)
+    auth: AuthSettings = Field(default_factory=AuthSettings)
+    batching: BatchingSettings = Field(default_factory=BatchingSettings)
+    audit: AuditSettings = Field(default_factory=AuditSettings)
 
 
 @lru_cache(maxsize=1)

@@ -1,54 +1,131 @@
 """The FastAPI application factory.
 
-The lifespan builds the services (model, graph) and the Redis pool once; handlers only borrow them.
+The lifespan builds the services (model behind its micro-batcher, graph), the Redis pool, the robot
+link, the audit log and the outcome auditor once; handlers only borrow them. Middleware gives every
+request an id, a JSON log line, a latency observation and a body-size bound.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import logging
+import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from urllib.parse import quote, urlsplit, urlunsplit
 
 import redis.asyncio as aioredis
 from fastapi import FastAPI, Request
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
 from server.api import execution, health, understanding
+from server.batching import BatcherFullError
 from server.execution.link import RobotLink
+from server.execution.outcomes import outcome_auditor
+from server.observability.audit import AuditLog
+from server.observability.logs import configure_logging, request_id_from, request_id_var
+from server.observability.metrics import Metrics
+from server.security.auth import Authenticator
 from server.settings import MAX_REQUEST_CHARS, Settings, get_settings
 
 #: Bodies larger than this are refused before parsing: a 4,000-character request fits many times over.
 MAX_BODY_BYTES = 64 * 1024
+log = logging.getLogger("uspilot.http")
+
+
+def redis_url_with_credentials(settings: Settings) -> str:
+    """``redis_url`` with the configured ACL user and password put in (they win over the URL's own)."""
+    if settings.redis_username is None and settings.redis_password is None:
+        return settings.redis_url
+    parts = urlsplit(settings.redis_url)
+    user = settings.redis_username if settings.redis_username is not None else (parts.username or "")
+    password = settings.redis_password.get_secret_value() if settings.redis_password else (parts.password or "")
+    host = parts.hostname or "127.0.0.1"
+    netloc = f"{quote(user, safe='')}:{quote(password, safe='')}@{host}" + (f":{parts.port}" if parts.port else "")
+    return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
+    metrics = Metrics()
+    auth = Authenticator(settings.auth)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         from server.services import build_services
 
-        app.state.settings = settings
-        app.state.services = await run_in_threadpool(build_services, settings)
-        app.state.redis = aioredis.Redis.from_url(settings.redis_url, socket_connect_timeout=1.0)
+        configure_logging(settings.log_format, settings.log_level)
+        if not settings.auth.enabled:
+            log.warning("authentication is OFF: every caller is an operator (development only)")
+        elif not settings.auth.tokens:
+            log.warning("no bearer tokens configured (USPILOT_AUTH__TOKENS): every protected endpoint answers 401")
+        app.state.services = await run_in_threadpool(build_services, settings, metrics.observe_batch)
+        app.state.redis = aioredis.Redis.from_url(redis_url_with_credentials(settings), socket_connect_timeout=1.0)
         app.state.link = RobotLink(app.state.redis, app.state.services.graph, settings.redis_prefix,
                                    settings.execution)
+        app.state.audit = AuditLog(app.state.redis, settings.redis_prefix, settings.audit.enabled)
+        app.state.background = set()
+        app.state.robots_seen = {settings.execution.default_robot_id}
+        auditor = asyncio.create_task(outcome_auditor(app.state.link, app.state.audit, settings.audit.outcome_poll_s))
         try:
             yield
         finally:
+            for task in [auditor, *app.state.background]:
+                task.cancel()
+            for task in [auditor, *app.state.background]:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
             await app.state.redis.aclose()
+            await run_in_threadpool(app.state.services.close)
 
     app = FastAPI(title="USPilot", version="0.1.0", lifespan=lifespan,
                   description="Robotic ultrasound assistant: intent routing, API-graph planning and QA. "
-                              f"Request texts are 1..{MAX_REQUEST_CHARS} characters.")
+                              f"Request texts are 1..{MAX_REQUEST_CHARS} characters. Endpoints other than "
+                              "/health, /ready and /metrics need a bearer token (roles: viewer, operator).")
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.auth = auth
 
     @app.middleware("http")
-    async def limit_body(request: Request, call_next):  # type: ignore[no-untyped-def]
-        length = request.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > MAX_BODY_BYTES:
-            return JSONResponse(status_code=413,
-                                content={"detail": f"request body over {MAX_BODY_BYTES} bytes"})
-        return await call_next(request)
+    async def observe(request: Request, call_next):  # type: ignore[no-untyped-def]
+        request_id = request_id_from(request.headers.get("x-request-id"))
+        token = request_id_var.set(request_id)
+        t0 = time.perf_counter()
+        status = 500
+        try:
+            length = request.headers.get("content-length")
+            if length is not None and length.isdigit() and int(length) > MAX_BODY_BYTES:
+                response = JSONResponse(status_code=413,
+                                        content={"detail": f"request body over {MAX_BODY_BYTES} bytes"})
+            else:
+                response = await call_next(request)
+            status = response.status_code
+            response.headers["X-Request-ID"] = request_id
+            return response
+        finally:
+            route = request.scope.get("route")
+            endpoint = getattr(route, "path", "unmatched")
+            seconds = time.perf_counter() - t0
+            metrics.requests.labels(endpoint=endpoint, status=str(status)).inc()
+            metrics.request_seconds.labels(endpoint=endpoint).observe(seconds)
+            principal = getattr(request.state, "principal", None)
+            log.info("request", extra={"method": request.method, "path": request.url.path, "status": status,
+                                       "ms": round(seconds * 1e3, 2),
+                                       "principal": principal.name if principal else None})
+            request_id_var.reset(token)
+
+    @app.exception_handler(BatcherFullError)
+    async def overloaded(_request: Request, exc: BatcherFullError) -> JSONResponse:
+        return JSONResponse(status_code=503, content={"detail": str(exc)}, headers={"Retry-After": "1"})
+
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=False,
+                           allow_methods=["GET", "POST"], allow_headers=["Authorization", "Content-Type",
+                                                                         "X-Request-ID"],
+                           expose_headers=["X-Request-ID"])
 
     app.include_router(health.router)
     app.include_router(understanding.router)

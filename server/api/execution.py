@@ -5,6 +5,7 @@ Thin handlers over :class:`~server.execution.link.RobotLink`; every refusal is a
 
 from __future__ import annotations
 
+import asyncio
 import json
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
@@ -13,6 +14,7 @@ import redis
 from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import StreamingResponse
 
+from server.api.deps import AuditDep, OperatorDep, StreamViewerDep, ViewerDep
 from server.api.schemas import ControlRequest, ControlResponse, ExecuteRequest, SessionResponse, SessionState
 from server.execution.link import (
     RobotLatchedError,
@@ -22,6 +24,8 @@ from server.execution.link import (
     UnknownPlanError,
     UnknownSessionError,
 )
+from server.observability.audit import AuditLog
+from server.security.auth import AuthError, Principal, check_control_role
 from shared.plan import Plan, PlanValidationError
 
 router = APIRouter(tags=["execution"])
@@ -50,15 +54,50 @@ def robot_errors(exc: Exception) -> HTTPException:
     if isinstance(exc, ValueError):  # e.g. a robot id that cannot name Redis keys
         return HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc))
     if isinstance(exc, redis.RedisError):
-        return HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=f"the robot link (Redis) is unavailable: {exc}")
+        return HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE,
+                             detail=f"the robot link (Redis) is unavailable: {exc}")
     raise exc
 
 
-async def start_session(link: RobotLink, plan: Plan, robot_id: str | None) -> Session:
+async def start_session(request: Request, link: RobotLink, audit: AuditLog, who: Principal, plan: Plan,
+                        robot_id: str | None) -> Session:
+    """Publish a plan, audit it, and time the agent's acknowledgement in the background."""
     try:
-        return await link.execute(plan, robot_id)
+        session = await link.execute(plan, robot_id)
     except Exception as exc:  # mapped to a 4xx/503, or re-raised as it is
+        if isinstance(exc, (PlanValidationError, RobotLatchedError, RobotOfflineError)):
+            await audit.record("refused", who.name, path=request.url.path, plan_id=plan.plan_id, reason=str(exc))
         raise robot_errors(exc) from exc
+    request.app.state.robots_seen.add(session.robot_id)
+    await audit.record("execution", who.name, session_id=session.session_id, robot_id=session.robot_id,
+                       plan_id=plan.plan_id, idempotency_key=session.idempotency_key,
+                       apis=[s.api for s in plan.steps])
+    await audit.session_started(session.session_id)
+    metrics = request.app.state.metrics
+    timeout = request.app.state.settings.execution.ack_timeout_s
+
+    async def time_ack() -> None:
+        ms = await link.wait_for_ack(session, timeout)
+        if ms is not None:
+            metrics.stage_seconds.labels(endpoint="execute", stage="agent_ack").observe(ms / 1e3)
+
+    task = asyncio.create_task(time_ack())
+    request.app.state.background.add(task)
+    task.add_done_callback(request.app.state.background.discard)
+    return session
+
+
+async def audited_control(request: Request, link: RobotLink, audit: AuditLog, who: Principal, robot_id: str | None,
+                          action: Any, delta_n: float | None, reason: str) -> dict[str, Any]:
+    """Send one live control (the caller checked the role) and audit it."""
+    try:
+        out = await link.control(robot_id, action, delta_n, reason)
+    except Exception as exc:
+        raise robot_errors(exc) from exc
+    request.app.state.robots_seen.add(out["robot_id"])
+    await audit.record("control", who.name, robot_id=out["robot_id"], action=action, delta_n=delta_n,
+                       command_id=out["command_id"], reason=reason[:300])
+    return out
 
 
 def session_json(session: Session) -> dict[str, Any]:
@@ -69,16 +108,21 @@ def session_json(session: Session) -> dict[str, Any]:
 
 @router.post("/execute", response_model=SessionResponse, status_code=status.HTTP_202_ACCEPTED,
              summary="Send a validated plan (by id from /plan, or in full) to a robot")
-async def execute(body: ExecuteRequest, link: LinkDep) -> SessionResponse:
+async def execute(body: ExecuteRequest, request: Request, link: LinkDep, who: OperatorDep,
+                  audit: AuditDep) -> SessionResponse:
+    await audit.record("request", who.name, endpoint="/execute", plan_id=body.plan_id,
+                       full_plan=body.plan is not None, robot_id=body.robot_id)
     try:
         plan = body.plan if body.plan is not None else await link.stored_plan(body.plan_id or "")
     except Exception as exc:
         raise robot_errors(exc) from exc
-    return SessionResponse(**session_json(await start_session(link, plan, body.robot_id)))
+    await audit.record("approval", who.name, plan_id=plan.plan_id, via="/execute",
+                       apis=[s.api for s in plan.steps])
+    return SessionResponse(**session_json(await start_session(request, link, audit, who, plan, body.robot_id)))
 
 
 @router.get("/sessions/{session_id}", response_model=SessionState, summary="A session's state and step outcomes")
-async def session_state(session_id: str, link: LinkDep) -> SessionState:
+async def session_state(session_id: str, link: LinkDep, _who: ViewerDep) -> SessionState:
     try:
         return SessionState(**await link.state(await link.session(session_id)))
     except Exception as exc:
@@ -87,7 +131,7 @@ async def session_state(session_id: str, link: LinkDep) -> SessionState:
 
 @router.get("/sessions/{session_id}/events", summary="Server-sent events: step events and telemetry",
             response_class=StreamingResponse)
-async def session_events(session_id: str, link: LinkDep) -> StreamingResponse:
+async def session_events(session_id: str, link: LinkDep, _who: StreamViewerDep) -> StreamingResponse:
     try:
         session = await link.session(session_id)
     except Exception as exc:
@@ -103,8 +147,12 @@ async def session_events(session_id: str, link: LinkDep) -> StreamingResponse:
 
 @router.post("/robots/{robot_id}/control", response_model=ControlResponse, status_code=status.HTTP_202_ACCEPTED,
              summary="Interrupt, continue, change the force, or e-stop a robot now")
-async def control(robot_id: str, body: ControlRequest, link: LinkDep) -> ControlResponse:
+async def control(robot_id: str, body: ControlRequest, request: Request, link: LinkDep, who: ViewerDep,
+                  audit: AuditDep) -> ControlResponse:
     try:
-        return ControlResponse(**await link.control(robot_id, body.action, body.delta_n, body.reason))
-    except Exception as exc:
-        raise robot_errors(exc) from exc
+        check_control_role(who, body.action)
+    except AuthError as exc:
+        await audit.record("refused", who.name, path=request.url.path, action=body.action, reason=exc.reason)
+        raise HTTPException(exc.status, detail=exc.reason) from exc
+    return ControlResponse(**await audited_control(request, link, audit, who, robot_id, body.action, body.delta_n,
+                                                   body.reason))

@@ -155,3 +155,9 @@ class HealthResponse(BaseModel):
     graph_id: str
     redis: bool
     methods: dict[str, str]
+
+
+class ReadyResponse(BaseModel):
+    ready: bool
+    model: bool
+    redis: bool

@@ -174,6 +174,22 @@ class RobotLink:
         return {"session_id": session.session_id, "robot_id": session.robot_id, "plan_id": session.plan_id,
                 "idempotency_key": session.idempotency_key, "status": status, "outcome": outcome, "steps": steps}
 
+    async def wait_for_ack(self, session: Session, timeout_s: float) -> float | None:
+        """Milliseconds from publishing until the agent's first event for this session (its
+        acknowledgement), or None if none came within ``timeout_s``. Read-only: it only times."""
+        names = self.names(session.robot_id)
+        cursor = f"{int(session.created_at * 1000)}-0"
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            replies = await self.redis.xread({names.events: cursor}, block=max(1, int(left * 1000)), count=100)
+            for _stream, entries in replies or []:
+                for entry_id, fields in entries:
+                    cursor = entry_id.decode() if isinstance(entry_id, bytes) else entry_id
+                    env = _decode(fields)
+                    if isinstance(env, StepEventEnvelope) and env.idempotency_key == session.idempotency_key:
+                        return max(0.0, (time.time() - session.created_at) * 1e3)
+        return None
+
     # ------------------------------------------------------------------ live control
     async def control(self, robot_id: str | None, action: ControlAction, delta_n: float | None = None,
                       reason: str = "") -> dict[str, Any]:

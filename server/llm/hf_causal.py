@@ -83,9 +83,42 @@ class HFCausalLM(LLMBackend):
             raise ValueError(f"layers must lie in [-{n + 1}, {n}], got {list(layers)}")
         enc = self._encode(texts, "right")
         with self._lock, torch.inference_mode():
-            out = self.model(**enc, output_hidden_states=True, use_cache=False)
-        states = torch.stack([out.hidden_states[layer] for layer in resolved])
+            if max(resolved) < n and self._decoder_stack() is not None:
+                by_layer = self._states_below_top(enc, max(resolved))
+            else:
+                by_layer = self.model(**enc, output_hidden_states=True, use_cache=False).hidden_states
+        states = torch.stack([by_layer[layer] for layer in resolved])
         return HiddenStates(layers=resolved, states=states, mask=enc["attention_mask"])
+
+    def _decoder_stack(self) -> torch.nn.Module | None:
+        """The Llama-family decoder (embeddings, rotary table, layer list), if the model has that shape."""
+        base = getattr(self.model, "model", None)
+        if all(hasattr(base, a) for a in ("embed_tokens", "rotary_emb", "layers", "config")):
+            return base
+        return None
+
+    def _states_below_top(self, enc: dict[str, torch.Tensor], upto: int) -> list[torch.Tensor]:
+        """Hidden states 0..upto from running only the first ``upto`` blocks.
+
+        The router reads layer n−L (20 of 30 here): the top blocks and the vocabulary projection
+        would be a third of the forward spent on nothing. The loop is the decoder's own forward,
+        stopped early; a test holds it equal to the full model's ``output_hidden_states``.
+        """
+        from transformers.masking_utils import create_causal_mask
+
+        base = self._decoder_stack()
+        assert base is not None
+        hidden = base.embed_tokens(enc["input_ids"])
+        position_ids = torch.arange(hidden.shape[1], device=hidden.device).unsqueeze(0)
+        mask = create_causal_mask(config=base.config, inputs_embeds=hidden, attention_mask=enc["attention_mask"],
+                                  cache=None, position_ids=position_ids)
+        rotary = base.rotary_emb(hidden, position_ids=position_ids)
+        states = [hidden]
+        for block in base.layers[:upto]:
+            hidden = block(hidden, attention_mask=mask, position_embeddings=rotary, position_ids=position_ids,
+                           cache=None, use_cache=False)
+            states.append(hidden)
+        return states
 
     # -- generation --------------------------------------------------------------------------------
     def generate(self, prompts: Sequence[str], max_new_tokens: int | None = None,

@@ -22,8 +22,10 @@ from robot_agent.daemon.config import DaemonConfig
 from robot_agent.runner import SimRunner
 from robot_agent.settings import AgentSettings
 from server.api.app import create_app
+from server.observability.audit import audit_stream, decode_audit
 from server.settings import Settings
 from shared.streams import ControlEnvelope, HeartbeatEnvelope, StreamNames, decode_entry, encode_entry
+from tests.server.conftest import OPERATOR_TOKEN, VIEWER_TOKEN, bearer
 
 pytestmark = pytest.mark.model
 
@@ -54,7 +56,8 @@ def prefix(redis_url: str) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def app_client(settings: Settings, services, prefix: str) -> Iterator[TestClient]:  # type: ignore[no-untyped-def]
-    with TestClient(create_app(settings.model_copy(update={"redis_prefix": prefix}))) as client:
+    with TestClient(create_app(settings.model_copy(update={"redis_prefix": prefix})),
+                    headers=bearer(OPERATOR_TOKEN)) as client:
         yield client
 
 
@@ -173,3 +176,62 @@ def test_execute_refusals_are_4xx_or_503_with_a_reason(
     assert latched.status_code == 409 and "reset" in latched.json()["detail"]
     assert r.xlen(names.commands) == 0  # nothing was sent to either robot
     assert app_client.get("/sessions/nope").status_code == 404
+
+
+def _audit(redis_url: str, prefix: str) -> list[dict]:
+    r = redis.Redis.from_url(redis_url)
+    try:
+        return [decode_audit(f) for _i, f in r.xrange(audit_stream(prefix))]
+    finally:
+        r.close()
+
+
+def test_the_audit_stream_traces_a_spoken_request_to_its_outcome(
+    app_client: TestClient, agent: Agent, redis_url: str, prefix: str
+) -> None:
+    before = len(_audit(redis_url, prefix))
+    body = app_client.post("/plan", json={"text": "Please scan the thyroid and report to endocrinology.",
+                                          "execute": True}).json()
+    session_id = body["session"]["session_id"]
+    assert _wait_final(app_client, session_id)["status"] == "completed"
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:  # the outcome auditor polls every 0.5 s in the tests
+        entries = _audit(redis_url, prefix)[before:]
+        if any(e["kind"] == "outcome" and e["body"]["session_id"] == session_id for e in entries):
+            break
+        time.sleep(0.2)
+    mine = [e for e in entries if e["kind"] != "outcome" or e["body"]["session_id"] == session_id]
+    kinds = [e["kind"] for e in mine]
+    assert kinds[:5] == ["request", "route", "plan", "approval", "execution"], kinds
+    assert kinds.count("outcome") == 1 and mine[-1]["kind"] == "outcome"
+    assert mine[0]["body"]["text"].startswith("Please scan the thyroid")
+    assert mine[2]["body"]["plan_id"] == body["plan_id"] and mine[4]["body"]["session_id"] == session_id
+    assert mine[-1]["body"]["status"] == "completed"
+    assert {e["principal"] for e in mine[:5]} == {"test-operator"}
+    assert len({e["request_id"] for e in mine[:5]}) == 1  # one request id ties the request's entries
+    # The agent's acknowledgement was timed as a stage of its own.
+    metrics = app_client.get("/metrics").text
+    assert 'uspilot_stage_seconds_count{endpoint="execute",stage="agent_ack"}' in metrics
+    assert 'uspilot_robot_heartbeat_age_seconds{robot_id="robot-1"}' in metrics
+
+
+def test_a_viewer_may_stop_but_not_start_or_resume(app_client: TestClient, redis_url: str, prefix: str) -> None:
+    viewer = bearer(VIEWER_TOKEN)
+    names = StreamNames.for_robot("robot-quiet", prefix=prefix)
+    r = redis.Redis.from_url(redis_url)
+    sent_before = r.xlen(names.control)
+    assert app_client.post("/robots/robot-quiet/control", json={"action": "estop"}, headers=viewer).status_code == 202
+    resume = app_client.post("/robots/robot-quiet/control", json={"action": "continue"}, headers=viewer)
+    assert resume.status_code == 403 and "operator" in resume.json()["detail"]
+    harder = app_client.post("/robots/robot-quiet/control", json={"action": "increase_force", "delta_n": 1.0},
+                             headers=viewer)
+    assert harder.status_code == 403
+    start = app_client.post("/execute", json={"plan": _plan(THYROID), "robot_id": "robot-quiet"}, headers=viewer)
+    assert start.status_code == 403
+    spoken = app_client.post("/plan", json={"text": "Scan the thyroid.", "execute": True, "robot_id": "robot-quiet"},
+                             headers=viewer)
+    assert spoken.status_code == 403 and "executing a plan" in spoken.json()["detail"]
+    assert r.xlen(names.control) == sent_before + 1  # only the e-stop went out
+    assert r.xlen(names.commands) == 0
+    kinds = [e["kind"] for e in _audit(redis_url, prefix)]
+    assert kinds.count("refused") >= 4

@@ -1,0 +1,1 @@
+"""The HTTP edge's guards: bearer tokens with roles."""
