@@ -49,6 +49,9 @@ def loadtest(
     token: Annotated[str | None, typer.Option(envvar="USPILOT_LOADTEST_TOKEN", show_envvar=True,
                                               help="Bearer token sent as Authorization: Bearer <token>.")] = None,
     text: Annotated[str | None, typer.Option(help="Override the request body's text.")] = None,
+    same_text: Annotated[bool, typer.Option("--same-text", help="Send the identical text every time (by default "
+                                            "each request's text ends in its own number, so server caches "
+                                            "cannot answer from memory).")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of tables.")] = False,
     max_seconds: Annotated[float, typer.Option(help="Wall-clock limit for the whole invocation; requests still "
                                                     "missing then make the run fail.")] = 600.0,
@@ -95,12 +98,12 @@ def loadtest(
         plans += [(ep, sc) for sc in scenarios]
 
     code = _run(plans, url=url, requests=requests, warmup=warmup, token=token, text=text, as_json=as_json,
-                max_seconds=max_seconds, budget_path=str(budget_path))
+                max_seconds=max_seconds, budget_path=str(budget_path), unique_texts=not same_text)
     raise typer.Exit(code)
 
 
 def _run(plans: list[tuple[Any, Any]], *, url: str, requests: int | None, warmup: int | None, token: str | None,
-         text: str | None, as_json: bool, max_seconds: float, budget_path: str) -> int:
+         text: str | None, as_json: bool, max_seconds: float, budget_path: str, unique_texts: bool = True) -> int:
     import asyncio
 
     from server.loadtest.report import full_report, render, scenario_report
@@ -119,7 +122,8 @@ def _run(plans: list[tuple[Any, Any]], *, url: str, requests: int | None, warmup
             result = asyncio.run(run_load(base_url=url, path=ep.path, method=ep.method, body=body,
                                           concurrency=sc.concurrency, requests=count, warmup=warm,
                                           timeout_s=ep.request_timeout_s, token=token, check_reachable=i == 0,
-                                          max_seconds=max(deadline - time.monotonic(), 0.0)))
+                                          max_seconds=max(deadline - time.monotonic(), 0.0),
+                                          unique_texts=unique_texts))
         except ServerUnreachableError as exc:
             _fail(str(exc), EXIT_UNREACHABLE)
         reports.append(scenario_report(ep.name, sc, result))

@@ -9,6 +9,7 @@ proxy settings from the environment are ignored, so no request can leave the mac
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import time
 from dataclasses import dataclass, field
@@ -123,8 +124,20 @@ async def _one(client: httpx.AsyncClient, method: str, url: str, body: dict[str,
                   end_s=t1 - t_zero, timings_ms=timings, error=error)
 
 
+#: Numbers every request of the process (warm-up and measured alike), so no two texts repeat.
+_request_numbers = itertools.count(1)
+
+
+def numbered_body(body: dict[str, Any] | None, n: int) -> dict[str, Any] | None:
+    """``body`` with its text made unique to request ``n``, so no cache on the server (a feature or a
+    prefix cache) can answer a repeated text from memory and flatter the figures."""
+    if not body or not isinstance(body.get("text"), str):
+        return body
+    return {**body, "text": f"{body['text']} (ref {n})"}
+
+
 async def _phase(client: httpx.AsyncClient, method: str, url: str, body: dict[str, Any] | None, count: int,
-                 concurrency: int, deadline: float, out: list[Sample]) -> bool:
+                 concurrency: int, deadline: float, out: list[Sample], unique_texts: bool = True) -> bool:
     """Run ``count`` requests over ``concurrency`` workers; False when the deadline cut it short."""
     if count <= 0:
         return True
@@ -135,7 +148,8 @@ async def _phase(client: httpx.AsyncClient, method: str, url: str, body: dict[st
         nonlocal issued
         while issued < count and time.perf_counter() < deadline:
             issued += 1  # one event loop: no lock needed between the check and the increment
-            out.append(await _one(client, method, url, body, t_zero))
+            sent = numbered_body(body, next(_request_numbers)) if unique_texts else body
+            out.append(await _one(client, method, url, sent, t_zero))
 
     tasks = [asyncio.ensure_future(worker()) for _ in range(min(concurrency, count))]
     remaining = deadline - time.perf_counter()
@@ -169,8 +183,8 @@ def make_client(concurrency: int, timeout_s: float, token: str | None = None) ->
 
 async def run_load(*, base_url: str, path: str, method: str = "POST", body: dict[str, Any] | None = None,
                    concurrency: int, requests: int, warmup: int = 0, timeout_s: float = 30.0,
-                   max_seconds: float = 600.0, token: str | None = None, check_reachable: bool = True
-                   ) -> RunResult:
+                   max_seconds: float = 600.0, token: str | None = None, check_reachable: bool = True,
+                   unique_texts: bool = True) -> RunResult:
     """Warm up, then issue ``requests`` measured requests with ``concurrency`` workers."""
     if concurrency < 1:
         raise ValueError("concurrency must be >= 1")
@@ -188,11 +202,12 @@ async def run_load(*, base_url: str, path: str, method: str = "POST", body: dict
         if check_reachable:
             await probe(client, base_url, min(timeout_s, 5.0))
         warm: list[Sample] = []
-        finished = await _phase(client, method, url, body, warmup, concurrency, deadline, warm)
+        finished = await _phase(client, method, url, body, warmup, concurrency, deadline, warm, unique_texts)
         result.warmup_completed = len(warm)
         result.warmup_errors = sum(not s.ok for s in warm)
         if finished:
-            finished = await _phase(client, method, url, body, requests, concurrency, deadline, result.samples)
+            finished = await _phase(client, method, url, body, requests, concurrency, deadline, result.samples,
+                                    unique_texts)
     result.wall_s = time.perf_counter() - t_start
     result.timed_out = not finished
     return result

@@ -274,6 +274,7 @@ class _State:
         self.lock = threading.Lock()
         self.hits: dict[str, int] = {}
         self.auth: set[str | None] = set()
+        self.texts: list[str | None] = []
 
     def hit(self, name: str) -> int:
         with self.lock:
@@ -292,6 +293,7 @@ def _tiny_app(state: _State) -> FastAPI:
     async def route(request: Request) -> dict:
         state.hit("route")
         state.auth.add(request.headers.get("authorization"))
+        state.texts.append((await request.json()).get("text"))
         await asyncio.sleep(SLEEP_S)
         return {"intent": "robot", "timings_ms": {"route": 1.0, "select": 2.0}}
 
@@ -442,3 +444,16 @@ def test_cli_all_endpoints_and_overrides(tiny_server: tuple[str, _State], tmp_pa
     assert [(s["endpoint"], s["scenario"], s["completed"]) for s in report["scenarios"]] == [
         ("route", "three", 3), ("plan", "ad-hoc-c3", 3), ("answer", "ad-hoc-c3", 3)]
     assert "Bearer from-env" in tiny_server[1].auth
+
+
+def test_each_request_text_is_unique_unless_asked_otherwise(tiny_server: tuple[str, _State]) -> None:
+    base, state = tiny_server
+    state.texts.clear()
+    asyncio.run(run_load(base_url=base, path="/route", body={"text": "scan"}, concurrency=2, requests=10, warmup=2,
+                         timeout_s=5))
+    assert len(state.texts) == 12 and len(set(state.texts)) == 12  # no server cache can answer from memory
+    assert all(t.startswith("scan (ref ") for t in state.texts)
+    state.texts.clear()
+    asyncio.run(run_load(base_url=base, path="/route", body={"text": "scan"}, concurrency=2, requests=5, warmup=0,
+                         timeout_s=5, unique_texts=False))
+    assert state.texts == ["scan"] * 5
