@@ -8,6 +8,8 @@ adapted model makes anyway. Classes: ``general`` (base model), ``medical`` (QA a
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,6 +52,54 @@ def router_features(llm: LLMBackend, texts: Sequence[str], layer: int) -> torch.
     return torch.cat(chunks)
 
 
+class FeatureCache:
+    """A thread-safe LRU of pooled features keyed by (layer, text), shared by the router and the live head.
+
+    ``Services.plan`` asks the live-command head and then the router about the same text at the same
+    layer; with one cache between them the model runs one forward for both. Texts are cut at
+    ``MAX_CHARS`` before the lookup, exactly as ``router_features`` cuts them. Missing texts are computed
+    outside the lock (two threads asking for the same new text may both compute it; the results agree).
+    """
+
+    def __init__(self, maxsize: int = 512) -> None:
+        if maxsize < 1:
+            raise ValueError("maxsize must be at least 1")
+        self.maxsize = maxsize
+        self._items: OrderedDict[tuple[int, str], torch.Tensor] = OrderedDict()
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
+    def features(self, llm: LLMBackend, texts: Sequence[str], layer: int) -> torch.Tensor:
+        """``router_features(llm, texts, layer)``, computing only the texts not seen recently."""
+        keys = [(layer, t[:MAX_CHARS]) for t in texts]
+        found: dict[tuple[int, str], torch.Tensor] = {}
+        with self._lock:
+            for key in keys:
+                if key in self._items:
+                    self._items.move_to_end(key)
+                    found[key] = self._items[key]
+            self.hits += sum(k in found for k in keys)
+        missing = list(dict.fromkeys(k[1] for k in keys if k not in found))
+        if missing:
+            fresh = router_features(llm, missing, layer)
+            with self._lock:
+                self.misses += len(missing)
+                for text, row in zip(missing, fresh, strict=True):
+                    found[(layer, text)] = self._items[(layer, text)] = row.clone()
+                    self._items.move_to_end((layer, text))
+                while len(self._items) > self.maxsize:
+                    self._items.popitem(last=False)
+        return torch.stack([found[k] for k in keys])
+
+
 @dataclass
 class RouterCheckpoint:
     layer: int
@@ -71,19 +121,25 @@ class RouterCheckpoint:
 class HiddenStateRouter:
     method = METHOD
 
-    def __init__(self, llm: LLMBackend, checkpoint: RouterCheckpoint) -> None:
+    def __init__(self, llm: LLMBackend, checkpoint: RouterCheckpoint, cache: FeatureCache | None = None) -> None:
         if checkpoint.hidden_size != llm.hidden_size:
             raise ValueError(f"router checkpoint expects hidden size {checkpoint.hidden_size}, the model has "
                              f"{llm.hidden_size}: train one with `uspilot train router`")
         self.llm = llm
         self.checkpoint = checkpoint
+        self.cache = cache
         self.mlp = RouterMLP(checkpoint.hidden_size)
         self.mlp.load_state_dict(checkpoint.state_dict)
         self.mlp.eval()
 
+    def features(self, texts: Sequence[str]) -> torch.Tensor:
+        if self.cache is not None:
+            return self.cache.features(self.llm, texts, self.checkpoint.layer)
+        return router_features(self.llm, texts, self.checkpoint.layer)
+
     def probabilities(self, texts: Sequence[str]) -> torch.Tensor:
         with torch.inference_mode():
-            return torch.softmax(self.mlp(router_features(self.llm, texts, self.checkpoint.layer)), dim=-1)
+            return torch.softmax(self.mlp(self.features(texts)), dim=-1)
 
     def decide(self, probs: torch.Tensor) -> RouteResult:
         scores = {c: round(float(p), 6) for c, p in zip(CLASSES, probs, strict=True)}
