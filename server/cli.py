@@ -233,7 +233,8 @@ def data_build(
 def train_router_cmd(
     data: Annotated[Path, typer.Option(help="Question Set built by `uspilot data build`.")] = Path(
         "data/build/question_set.jsonl"),
-    layer: Annotated[int, typer.Option(help="Hidden-state layer n-L (L = adapter layers).")] = 20,
+    layer: Annotated[int, typer.Option(help="Hidden-state layer n-L (L = adapter layers; 6: see "
+                                              "docs/benchmarks.md).")] = 6,
     seed: Annotated[int, typer.Option()] = 0,
     epochs: Annotated[int, typer.Option(min=1)] = 60,
     eval_limit: Annotated[int, typer.Option(help="Test items scored (0 = all).")] = 1500,

@@ -17,6 +17,8 @@ from rich.console import Console
 from rich.panel import Panel
 
 from server.local_redis import ensure_local_redis
+from server.observability.audit import audit_stream, decode_audit
+from server.security.auth import new_token
 from server.settings import get_settings
 from shared.plan import Plan
 from shared.streams import (
@@ -141,7 +143,25 @@ def _execute(console: Console, client: httpx.Client, r: redis.Redis, names: Stre
     plan = Plan(plan_id=response["plan_id"], request=response.get("request", ""), graph_id=response["graph_id"],
                 steps=response["steps"], edges=[tuple(e) for e in response["edges"]], planner=response["planner"])
     _show_report(console, r, names, plan, out)
+    _show_audit(console, r, names.prefix, session["session_id"], since_ms=_RUN_STARTED_MS)
     return ok and final["status"] == "completed"
+
+
+def _show_audit(console: Console, r: redis.Redis, prefix: str, session_id: str, since_ms: int) -> None:
+    """The audit trail this run left: who asked, how it was routed, planned, approved, executed, ended."""
+    deadline = time.monotonic() + 5.0  # the server audits outcomes on its own poll
+    while True:
+        entries = [decode_audit(f) for _i, f in r.xrange(audit_stream(prefix), min=f"{since_ms}-0")]
+        ended = any(e["kind"] == "outcome" and e["body"].get("session_id") == session_id for e in entries)
+        if ended or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    kinds: dict[str, int] = {}
+    for e in entries:
+        kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
+    console.print(f"audit stream {audit_stream(prefix)}: {len(entries)} entries "
+                  f"({', '.join(f'{k} {n}' for k, n in kinds.items())}); this scan's outcome "
+                  f"{'recorded' if ended else 'not yet recorded'}")
 
 
 def _brief(result: dict) -> str:
@@ -176,7 +196,12 @@ def _show_report(console: Console, r: redis.Redis, names: StreamNames, plan: Pla
         console.print(f"force plot ({len(samples)} telemetry samples): {path}")
 
 
+_RUN_STARTED_MS = 0
+
+
 def run_demo(port: int = 0) -> int:
+    global _RUN_STARTED_MS
+    _RUN_STARTED_MS = int(time.time() * 1000)
     console = Console()
     settings = get_settings()
     try:
@@ -186,8 +211,12 @@ def run_demo(port: int = 0) -> int:
         return 1
     port = port or _free_port()
     names = StreamNames.for_robot(DEMO_ROBOT, prefix="uspilot-demo")  # fixed: runs reuse, never pile up keys
+    # A token for this run only: the server keeps its hash, the demo's client sends it.
+    token, spec = new_token("demo-operator", "operator")
     env = {**os.environ, "USPILOT_PORT": str(port), "USPILOT_HOST": "127.0.0.1",
-           "USPILOT_REDIS_PREFIX": names.prefix, "USPILOT_EXECUTION__DEFAULT_ROBOT_ID": DEMO_ROBOT}
+           "USPILOT_REDIS_PREFIX": names.prefix, "USPILOT_EXECUTION__DEFAULT_ROBOT_ID": DEMO_ROBOT,
+           "USPILOT_AUTH__TOKENS": json.dumps([spec.model_dump()]), "USPILOT_LOG_FORMAT": "text",
+           "USPILOT_LOG_LEVEL": "WARNING"}
     console.print(f"starting the server on http://127.0.0.1:{port} (OpenAPI docs at /docs) …")
     proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env)
     out = Path("demo-out")
@@ -195,7 +224,8 @@ def run_demo(port: int = 0) -> int:
     agent = _start_agent(settings.redis_url, names.prefix, out / "agent.log")
     console.print(f"robot agent {DEMO_ROBOT} started on the simulated cell (log: {out / 'agent.log'})")
     try:
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300.0) as client:
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300.0,
+                          headers={"Authorization": f"Bearer {token}"}) as client:
             health = _wait_healthy(client, proc)
             console.print(f"server up: {health}")
             console.print("[dim]Router: the trained hidden-state MLP. Planner: the trained LLMEG. QA: the base "

@@ -133,13 +133,16 @@ class AuthSettings(BaseModel):
 class BatchingSettings(BaseModel):
     """The micro-batcher in front of the model: concurrent requests share forward passes.
 
-    A request waits at most ``max_wait_ms`` for company, and a batch holds at most ``max_batch``
-    requests, so a lone request pays a few milliseconds and a burst pays one forward instead of many.
+    Batches form from the requests that queued while the previous batch ran (at most ``max_batch``);
+    a request may also wait up to ``max_wait_ms`` for company. The default wait is 0: on this CPU the
+    model is busy for 20+ ms per forward, so under load the queue fills on its own, and a lone request
+    should not pay for company that is not coming (measured: /route p50 35.8 ms with a 1 ms wait versus
+    30.1 ms with none at one client; 97 versus 96 requests/s at sixteen).
     """
 
     enabled: bool = True
     max_batch: int = Field(default=16, ge=1, le=256)
-    max_wait_ms: float = Field(default=4.0, ge=0.0, le=1000.0)
+    max_wait_ms: float = Field(default=0.0, ge=0.0, le=1000.0)
     #: Requests waiting beyond this are refused with 503 rather than queued without bound.
     max_queue: int = Field(default=512, ge=1)
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from urllib.parse import quote, urlsplit, urlunsplit
@@ -26,7 +25,8 @@ from server.batching import BatcherFullError
 from server.execution.link import RobotLink
 from server.execution.outcomes import outcome_auditor
 from server.observability.audit import AuditLog
-from server.observability.logs import configure_logging, request_id_from, request_id_var
+from server.observability.http import RequestObserver
+from server.observability.logs import configure_logging
 from server.observability.metrics import Metrics
 from server.security.auth import Authenticator
 from server.settings import MAX_REQUEST_CHARS, Settings, get_settings
@@ -89,34 +89,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = metrics
     app.state.auth = auth
 
-    @app.middleware("http")
-    async def observe(request: Request, call_next):  # type: ignore[no-untyped-def]
-        request_id = request_id_from(request.headers.get("x-request-id"))
-        token = request_id_var.set(request_id)
-        t0 = time.perf_counter()
-        status = 500
-        try:
-            length = request.headers.get("content-length")
-            if length is not None and length.isdigit() and int(length) > MAX_BODY_BYTES:
-                response = JSONResponse(status_code=413,
-                                        content={"detail": f"request body over {MAX_BODY_BYTES} bytes"})
-            else:
-                response = await call_next(request)
-            status = response.status_code
-            response.headers["X-Request-ID"] = request_id
-            return response
-        finally:
-            route = request.scope.get("route")
-            endpoint = getattr(route, "path", "unmatched")
-            seconds = time.perf_counter() - t0
-            metrics.requests.labels(endpoint=endpoint, status=str(status)).inc()
-            metrics.request_seconds.labels(endpoint=endpoint).observe(seconds)
-            principal = getattr(request.state, "principal", None)
-            log.info("request", extra={"method": request.method, "path": request.url.path, "status": status,
-                                       "ms": round(seconds * 1e3, 2),
-                                       "principal": principal.name if principal else None})
-            request_id_var.reset(token)
-
     @app.exception_handler(BatcherFullError)
     async def overloaded(_request: Request, exc: BatcherFullError) -> JSONResponse:
         return JSONResponse(status_code=503, content={"detail": str(exc)}, headers={"Retry-After": "1"})
@@ -127,6 +99,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                                                          "X-Request-ID"],
                            expose_headers=["X-Request-ID"])
 
+    # Added last, so it is the outermost layer: every answer (CORS preflights included) is observed.
+    app.add_middleware(RequestObserver, metrics=metrics, max_body_bytes=MAX_BODY_BYTES)
     app.include_router(health.router)
     app.include_router(understanding.router)
     app.include_router(execution.router)

@@ -52,10 +52,12 @@ def _plan_audit(out: dict[str, Any]) -> dict[str, Any]:
 async def route(body: TextRequest, services: ServicesDep, who: ViewerDep, audit: AuditDep,
                 metrics: MetricsDep) -> RouteResponse:
     text = valid_text(body.text)
-    await audit.record("request", who.name, endpoint="/route", text=text)
     out = await _timed("route", services.router.route, text)
     metrics.observe_stages("route", out["timings_ms"])
-    await audit.record("route", who.name, intent=out["intent"], adapter=out.get("adapter"), scores=out["scores"])
+    # Routing changes nothing, so the request and its route are audited together, in one round trip.
+    await audit.record_many([("request", {"endpoint": "/route", "text": text}),
+                             ("route", {"intent": out["intent"], "adapter": out.get("adapter"),
+                                        "scores": out["scores"]})], who.name)
     return RouteResponse(**out)
 
 

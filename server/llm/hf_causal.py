@@ -100,8 +100,8 @@ class HFCausalLM(LLMBackend):
     def _states_below_top(self, enc: dict[str, torch.Tensor], upto: int) -> list[torch.Tensor]:
         """Hidden states 0..upto from running only the first ``upto`` blocks.
 
-        The router reads layer n−L (20 of 30 here): the top blocks and the vocabulary projection
-        would be a third of the forward spent on nothing. The loop is the decoder's own forward,
+        The router reads layer n−L (6 of 30 here): the top blocks and the vocabulary projection
+        would be most of the forward spent on nothing. The loop is the decoder's own forward,
         stopped early; a test holds it equal to the full model's ``output_hidden_states``.
         """
         from transformers.masking_utils import create_causal_mask

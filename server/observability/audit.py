@@ -40,16 +40,26 @@ class AuditLog:
 
     async def record(self, kind: AuditKind, principal: str | None = None, **body: Any) -> str | None:
         """XADD one entry; its id, or None when auditing is off or Redis is unreachable."""
-        if not self.enabled:
-            return None
-        fields = {"v": "1", "kind": kind, "at": f"{time.time():.6f}", "request_id": request_id_var.get(),
-                  "principal": principal or "-", "body": json.dumps(body, default=str)}
+        ids = await self.record_many([(kind, body)], principal)
+        return ids[0] if ids else None
+
+    async def record_many(self, entries: list[tuple[AuditKind, dict[str, Any]]], principal: str | None = None
+                          ) -> list[str]:
+        """Several entries in order, in one round trip (a request that has no side effects is audited
+        once it is answered: its request and its outcome together)."""
+        if not self.enabled or not entries:
+            return []
+        at, request_id = f"{time.time():.6f}", request_id_var.get()
         try:
-            entry = await self.redis.xadd(self.stream, fields)
+            async with self.redis.pipeline(transaction=False) as pipe:
+                for kind, body in entries:
+                    pipe.xadd(self.stream, {"v": "1", "kind": kind, "at": at, "request_id": request_id,
+                                            "principal": principal or "-", "body": json.dumps(body, default=str)})
+                ids = await pipe.execute()
         except redis.RedisError as exc:
-            log.error("audit entry %s not written: %s", kind, exc)
-            return None
-        return entry.decode() if isinstance(entry, bytes) else str(entry)
+            log.error("audit entries %s not written: %s", [k for k, _ in entries], exc)
+            return []
+        return [i.decode() if isinstance(i, bytes) else str(i) for i in ids]
 
     async def session_started(self, session_id: str) -> None:
         try:
