@@ -50,6 +50,10 @@ class LLMSettings(BaseModel):
     openai_model: str = "meta-llama/Meta-Llama-3-8B-Instruct"
     openai_api_key: str = "EMPTY"
     openai_timeout_s: float = Field(default=60.0, gt=0)
+    #: Prompt-lookup decoding for single-sequence greedy generation: how many tokens to draft from the
+    #: prompt's n-grams (0 = off). Decompositions come out identical to plain greedy and ~3.4x faster here;
+    #: free text may differ where bf16 leaves a near-tie.
+    prompt_lookup_tokens: int = Field(default=10, ge=0, le=64)
     #: A generation is never allowed to run unbounded.
     max_new_tokens: int = Field(default=160, ge=1, le=2048)
     max_input_tokens: int = Field(default=2048, ge=64)

@@ -23,7 +23,8 @@ def load_backend(cfg: LLMSettings) -> LLMBackend:
         gguf = locate_gguf(cfg.gguf_package, cfg.gguf_file)
         return HFCausalLM(ensure_converted(gguf, cfg.cache_dir), name=f"embedded:{gguf.stem}",
                           dtype=cfg.dtype, device=cfg.device, max_new_tokens=cfg.max_new_tokens,
-                          max_input_tokens=cfg.max_input_tokens, attn_implementation=cfg.attn_implementation)
+                          max_input_tokens=cfg.max_input_tokens, attn_implementation=cfg.attn_implementation,
+                          prompt_lookup_tokens=cfg.prompt_lookup_tokens)
     if cfg.backend == "hf":
         from server.llm.hf_causal import HFCausalLM
 
@@ -33,7 +34,7 @@ def load_backend(cfg: LLMSettings) -> LLMBackend:
                 "(it needs config.json and weights; download one with `huggingface-cli download`)")
         return HFCausalLM(cfg.model_path, name=f"hf:{cfg.model_path.name}", dtype=cfg.dtype, device=cfg.device,
                           max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens,
-                          attn_implementation=cfg.attn_implementation)
+                          attn_implementation=cfg.attn_implementation, prompt_lookup_tokens=cfg.prompt_lookup_tokens)
     from server.llm.openai_http import OpenAICompatibleLLM
 
     return OpenAICompatibleLLM(cfg.openai_base_url, cfg.openai_model, cfg.openai_api_key, cfg.openai_timeout_s,

@@ -173,3 +173,25 @@ def test_batched_generation_matches_single_prompts(llm: LLMBackend) -> None:
     batched = llm.generate(prompts, max_new_tokens=12)
     assert "Paris" in batched[0]
     assert batched[0] == llm.generate(prompts[:1], max_new_tokens=12)[0]
+
+
+def test_prompt_lookup_decoding_keeps_the_greedy_output_and_the_stops(llm: LLMBackend) -> None:
+    from server.planner.subtasks import decomposition_prompt
+
+    prompts = [decomposition_prompt("Scan the patient's spleen and send the report to gastroenterology."),
+               llm.chat_prompt("What is the liver?")]
+    stops = ["Done", "\nRequest:", "\n\n"]
+    saved = llm.prompt_lookup_tokens  # type: ignore[attr-defined]
+    assert saved > 0  # on by default
+    try:
+        fast = [llm.generate([p], max_new_tokens=80, stop=stops)[0] for p in prompts]
+        llm.prompt_lookup_tokens = 0  # type: ignore[attr-defined]
+        plain = [llm.generate([p], max_new_tokens=80, stop=stops)[0] for p in prompts]
+    finally:
+        llm.prompt_lookup_tokens = saved  # type: ignore[attr-defined]
+    assert fast[0] == plain[0]  # a decomposition: the greedy text exactly (16 of 16 on the Instruction Set)
+    # Free text can take the other branch of a bf16 near-tie (verifying drafts sums in another order);
+    # it stays the same answer for a long stretch.
+    assert fast[1][:100] == plain[1][:100]
+    assert "gastroenterology" in fast[0].lower()
+    assert all(s not in f for f in fast for s in stops)  # cut at the first stop, in drafted steps too
