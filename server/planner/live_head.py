@@ -1,0 +1,114 @@
+"""The trained live-command head: "that hurts", "stop", "carry on" → one live-control API, or None.
+
+A spoken command that arrives while a scan runs must become a single live-control step (the graph's
+APIs with no edges, see ``live_control_apis``). The head is a small MLP (``RouterMLP`` with six
+outputs) over the very features the hidden-state router reads — the mean-pooled hidden state at the
+router checkpoint's layer — so with the shared ``FeatureCache`` routing and the live check cost one
+forward between them, and the noisy-channel ``LiveCommandDetector`` (one scoring pass per live API,
+~100 ms) is not needed. Classes: ``none`` (anything else: examination requests, questions) and the
+five live APIs. ``detect`` answers the API only when the top class is a live API held with at least
+the threshold calibrated at training time (``uspilot train live``, server/train/live.py); otherwise
+None, and the request goes the normal way (router, then planner).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from server.llm.base import LLMBackend
+from server.router.hidden_state import FeatureCache, RouterMLP, router_features
+
+METHOD = "live-head-mlp"
+NONE = "none"
+LIVE_CLASSES = (NONE, "interrupt", "continue", "increase_force", "decrease_force", "emergency_stop")
+#: The APIs that make the robot stop or press less: a stop request mapped to any of them is safe.
+STOP_DIRECTION = frozenset({"interrupt", "emergency_stop", "decrease_force"})
+SHIPPED = Path(__file__).resolve().parent / "weights" / "live_head.pt"
+
+
+@dataclass
+class LiveHeadCheckpoint:
+    layer: int
+    hidden_size: int
+    threshold: float
+    model_name: str
+    classes: tuple[str, ...] = LIVE_CLASSES
+    state_dict: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({**self.__dict__, "classes": list(self.classes)}, path)
+
+    @classmethod
+    def load(cls, path: Path) -> LiveHeadCheckpoint:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+        return cls(**{**raw, "classes": tuple(raw["classes"])})
+
+
+@dataclass(frozen=True)
+class LiveDecision:
+    """The head's reading of one text: its top class, that class's probability, and the API (or None)."""
+
+    label: str
+    confidence: float
+    api: str | None
+
+
+class LiveCommandHead:
+    """``detect(text)``: the live-control API a request asks for, or None (same interface as the detector)."""
+
+    method = METHOD
+
+    def __init__(self, llm: LLMBackend, checkpoint: LiveHeadCheckpoint, cache: FeatureCache | None = None,
+                 apis: Sequence[str] | None = None) -> None:
+        if checkpoint.hidden_size != llm.hidden_size:
+            raise ValueError(f"live-head checkpoint expects hidden size {checkpoint.hidden_size}, the model has "
+                             f"{llm.hidden_size}: train one with `uspilot train live`")
+        if checkpoint.classes[0] != NONE:
+            raise ValueError(f"live-head classes must start with {NONE!r}, got {checkpoint.classes}")
+        unknown = set(checkpoint.classes[1:]) - set(apis) if apis is not None else set()
+        if unknown:
+            raise ValueError(f"live-head classes {sorted(unknown)} are not live-control APIs of this graph")
+        self.llm = llm
+        self.checkpoint = checkpoint
+        self.classes = checkpoint.classes
+        self.cache = cache
+        self.mlp = RouterMLP(checkpoint.hidden_size, n_classes=len(checkpoint.classes))
+        self.mlp.load_state_dict(checkpoint.state_dict)
+        self.mlp.eval()
+
+    @property
+    def layer(self) -> int:
+        return self.checkpoint.layer
+
+    @property
+    def threshold(self) -> float:
+        return self.checkpoint.threshold
+
+    def features(self, texts: Sequence[str]) -> torch.Tensor:
+        if self.cache is not None:
+            return self.cache.features(self.llm, texts, self.layer)
+        return router_features(self.llm, texts, self.layer)
+
+    def probabilities(self, texts: Sequence[str]) -> torch.Tensor:
+        """(len(texts), len(classes)) class probabilities."""
+        with torch.inference_mode():
+            return torch.softmax(self.mlp(self.features(texts)), dim=-1)
+
+    def decide(self, probs: torch.Tensor) -> LiveDecision:
+        k = int(probs.argmax())
+        label, confidence = self.classes[k], float(probs[k])
+        api = label if label != NONE and confidence >= self.threshold else None
+        return LiveDecision(label=label, confidence=confidence, api=api)
+
+    def decision(self, text: str) -> LiveDecision:
+        return self.decide(self.probabilities([text])[0])
+
+    def detect(self, text: str) -> str | None:
+        """The live-control API when the top class is one held with ≥ the calibrated threshold, else None."""
+        return self.decision(text).api
