@@ -25,7 +25,8 @@ app = typer.Typer(help="USPilot: robotic ultrasound assistant (router, planner, 
                   no_args_is_help=True, pretty_exceptions_enable=False)
 bench_app = typer.Typer(help="Benchmarks that print their figures (ratios, percentiles).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
-train_app = typer.Typer(help="Train the router (and later adapters and the planner).", no_args_is_help=True)
+train_app = typer.Typer(help="Train the router, the live-command head (and later adapters) and the planner.",
+                        no_args_is_help=True)
 app.add_typer(train_app, name="train")
 data_app = typer.Typer(help="Datasets: build the Instruction Set and the Question Set.", no_args_is_help=True)
 app.add_typer(data_app, name="data")
@@ -256,6 +257,34 @@ def train_router_cmd(
         _fail(f"--layer must lie in 1..{llm.num_layers}")
     ckpt = train_router(llm, rows, layer=layer, seed=seed, epochs=epochs, eval_limit=eval_limit,
                         threshold=threshold, out=out or SHIPPED)
+    _emit(ckpt.metrics)
+
+
+@train_app.command("live")
+def train_live_cmd(
+    seed: Annotated[int, typer.Option()] = 0,
+    epochs: Annotated[int, typer.Option(min=1)] = 200,
+    threshold_precision: Annotated[float, typer.Option(min=0.0, max=1.0,
+                                                       help="Live precision on val the threshold keeps.")] = 0.98,
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train the live-command head on the router's features; writes the checkpoint and a metrics JSON beside it."""
+    from server.llm import get_backend
+    from server.planner.live_head import SHIPPED as LIVE_SHIPPED
+    from server.router.hidden_state import SHIPPED, RouterCheckpoint
+    from server.settings import get_settings
+    from server.train.live import load_live_rows, load_probes, train_live
+
+    settings = get_settings()
+    router_path = settings.router.checkpoint or SHIPPED
+    if not router_path.is_file():
+        _fail(f"router checkpoint {router_path} is missing: the head reads the router's layer")
+    try:
+        rows, probes = load_live_rows(), load_probes()
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+    ckpt = train_live(get_backend(settings.llm), rows, layer=RouterCheckpoint.load(router_path).layer, probes=probes,
+                      seed=seed, epochs=epochs, threshold_precision=threshold_precision, out=out or LIVE_SHIPPED)
     _emit(ckpt.metrics)
 
 

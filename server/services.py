@@ -5,19 +5,23 @@ Keeping construction in one place means the CLI prints exactly what the service 
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 
 from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
+from server.planner.live_commands import live_control_apis
+from server.planner.live_head import NONE, LiveCommandHead, LiveHeadCheckpoint
+from server.planner.live_head import SHIPPED as LIVE_HEAD_SHIPPED
 from server.planner.llmeg.checkpoint import CheckpointError, PlannerCheckpoint
 from server.planner.llmeg.features import build_features
 from server.planner.llmeg.planner import LLMEGPlanner
-from server.planner.output import PlannerOutput
+from server.planner.output import PlannerOutput, live_control_output
 from server.planner.prompted import PromptedPlanner
 from server.qa.base_answer import BaseModelQA
-from server.router.hidden_state import SHIPPED, HiddenStateRouter, RouterCheckpoint
+from server.router.hidden_state import CLASS_ADAPTER, SHIPPED, FeatureCache, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
 from server.settings import MAX_REQUEST_CHARS, Settings
 from shared.api_graph import ApiGraph
@@ -25,6 +29,7 @@ from shared.graph_io import load_shipped_graph
 from shared.plan import Plan, PlanViolation, ensure_valid, validate_plan
 from shared.routing import Answer, Intent, RouteResult
 
+log = logging.getLogger(__name__)
 
 class RequestTextError(ValueError):
     """A request text the service refuses; ``too_long`` tells the HTTP edge to answer 413, not 422."""
@@ -88,6 +93,8 @@ class Services:
     router: HiddenStateRouter | PromptedRouter
     planner: LLMEGPlanner | PromptedPlanner
     qa: BaseModelQA
+    #: The trained live-command head; None means the planner's own (noisy-channel) detector decides.
+    live_head: LiveCommandHead | None = None
 
     def close(self) -> None:
         """Stop the micro-batcher's worker (the model itself stays loaded for the process)."""
@@ -101,23 +108,50 @@ class Services:
         return self.qa.answer(check_request_text(text))
 
     def plan(self, text: str) -> PlanResult:
-        """Route, then (for commands) decompose, select and validate. Questions get an empty plan."""
+        """Live check, route, then (for commands) decompose, select and validate. Questions get an empty plan.
+
+        With the trained live-command head, it runs first, on the features the router reads too (one
+        forward between them, through the shared ``FeatureCache``). When it is confident the request is
+        a live control ("stop", "that hurts"), the plan is that single step and the intent is robot even
+        if the router abstains or calls it a question: a stop or pain utterance said while the robot
+        presses on a patient must never be answered with "please rephrase". When its top class is a live
+        API held below the threshold, the planner's noisy-channel detector decides (the only case it
+        runs); otherwise the normal path runs, and the LLMEG planner does not repeat the live check.
+        """
         text = check_request_text(text)
+        timings: dict[str, float] = {}
+        live_api, leans_live = None, False
+        if self.live_head is not None:
+            t0 = time.perf_counter()
+            decision = self.live_head.decision(text)
+            live_api, leans_live = decision.api, decision.label != NONE
+            if live_api is None and leans_live and self.planner.live is not None:
+                # Top class live but below the threshold: the noisy-channel detector decides, as before the head.
+                live_api = self.planner.live.detect(text)
+            timings["live_check"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         route = self.router.route(text)
-        timings = {"route": (time.perf_counter() - t0) * 1e3}
-        if route.intent != Intent.robot:
+        timings["route"] = (time.perf_counter() - t0) * 1e3
+        if live_api is not None:
+            if route.intent != Intent.robot:
+                adapter = CLASS_ADAPTER["robot"] if CLASS_ADAPTER["robot"] in self.llm.adapters else "base"
+                route = RouteResult(intent=Intent.robot, scores=route.scores, adapter=adapter,
+                                    method=f"{route.method}+{self.live_head.method}")
+            out = live_control_output(self.graph, text, live_api, self.planner.method, timings["live_check"])
+        elif route.intent != Intent.robot:
             plan = Plan(request=text, graph_id=self.graph.graph_id, intent=Intent.qa.value,
                         planner=self.planner.method)
             return PlanResult(route=route, plan=plan, violations=[], timings_ms=timings)
-        out = self.planner.plan(text)
-        timings.update(out.timings_ms)
+        elif self.live_head is not None and isinstance(self.planner, LLMEGPlanner):
+            out = self.planner.plan(text, check_live=False)  # the live check above was the whole of it
+        else:
+            out = self.planner.plan(text)
+        timings.update({k: v for k, v in out.timings_ms.items() if not (k == "live_check" and k in timings)})
         t1 = time.perf_counter()
         violations = validate_plan(out.plan, self.graph)
         timings["validate"] = (time.perf_counter() - t1) * 1e3
         return PlanResult(route=route, plan=out.plan, violations=violations, raw_subtasks=out.raw_subtasks,
                           timings_ms=timings)
-
 
     def replan(self, plan: Plan, step_index: int, outcome: str, reason: str) -> tuple[PlannerOutput, list[PlanViolation]]:
         """The rest of a checked plan after a failed or interrupted step, validated like any plan."""
@@ -130,7 +164,8 @@ class Services:
         return out, validate_plan(out.plan, self.graph)
 
 
-def build_router(settings: Settings, llm: LLMBackend) -> HiddenStateRouter | PromptedRouter:
+def build_router(settings: Settings, llm: LLMBackend,
+                 cache: FeatureCache | None = None) -> HiddenStateRouter | PromptedRouter:
     """The configured router; the trained one needs its checkpoint and a backend with hidden states."""
     if settings.router.method == "zero-shot":
         return PromptedRouter(llm)
@@ -138,15 +173,39 @@ def build_router(settings: Settings, llm: LLMBackend) -> HiddenStateRouter | Pro
     if not path.is_file():
         raise ModelNotAvailableError(f"router checkpoint {path} is missing: train one with `uspilot train router` "
                                      "or set USPILOT_ROUTER__METHOD=zero-shot")
-    return HiddenStateRouter(llm, RouterCheckpoint.load(path))
+    return HiddenStateRouter(llm, RouterCheckpoint.load(path), cache=cache)
+
+
+def build_live_head(settings: Settings, llm: LLMBackend, graph: ApiGraph, router: HiddenStateRouter | PromptedRouter,
+                    cache: FeatureCache | None = None) -> LiveCommandHead | None:
+    """The shipped live-command head, or None (the planner's detector is the fallback).
+
+    None when live detection is off, the router is the zero-shot baseline (no hidden states to share),
+    the checkpoint is absent, or it was trained for another model or graph.
+    """
+    if not settings.planner.detect_live_commands or not isinstance(router, HiddenStateRouter):
+        return None
+    if not LIVE_HEAD_SHIPPED.is_file():
+        return None
+    try:
+        return LiveCommandHead(llm, LiveHeadCheckpoint.load(LIVE_HEAD_SHIPPED), cache=cache,
+                               apis=live_control_apis(graph))
+    except ValueError as exc:
+        log.warning("live-command head not used (%s); the noisy-channel detector decides", exc)
+        return None
 
 
 def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEGPlanner | PromptedPlanner:
-    """The configured planner; LLMEG needs a checkpoint trained on this very graph."""
+    """The configured planner; LLMEG needs a checkpoint trained on this very graph.
+
+    Its noisy-channel live detector stays: it is the fallback without a live head, decides when the
+    head leans live below its threshold, and answers when the planner is called on its own.
+    """
     cfg = settings.planner
+    detect = cfg.detect_live_commands
     if cfg.method == "prompted":
         return PromptedPlanner(llm, graph, max_subtasks=cfg.max_subtasks, subtask_tokens=cfg.subtask_tokens,
-                               selection=cfg.selection, detect_live_commands=cfg.detect_live_commands)
+                               selection=cfg.selection, detect_live_commands=detect)
     from server.train.planner import SHIPPED
 
     path = cfg.checkpoint or SHIPPED
@@ -155,7 +214,7 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
         features = build_features(checkpoint.features, llm, settings.llm.cache_dir)  # type: ignore[arg-type]
         return LLMEGPlanner(llm, graph, checkpoint, features, max_subtasks=cfg.max_subtasks,
                             subtask_tokens=cfg.subtask_tokens, order=cfg.order, beam_width=cfg.beam_width,
-                            detect_live_commands=cfg.detect_live_commands)
+                            detect_live_commands=detect)
     except CheckpointError as exc:
         raise ModelNotAvailableError(f"{exc}; or set USPILOT_PLANNER__METHOD=prompted") from None
 
@@ -164,14 +223,18 @@ def build_services(settings: Settings, batch_observer: BatchObserver | None = No
     """Load the model (once per process) and the graph, and wire the router, planner and QA to them.
 
     With batching on, every model call goes through one micro-batcher, so concurrent requests share
-    forward passes; ``batch_observer`` hears of each batch (the metrics).
+    forward passes; ``batch_observer`` hears of each batch (the metrics). The router and the live head
+    share one feature cache, so a /plan request pays one hidden-state forward for both.
     """
     llm: LLMBackend = get_backend(settings.llm)
     if settings.batching.enabled:
         llm = BatchedLLM(llm, settings.batching, batch_observer)
     graph = load_shipped_graph(settings.planner.graph)
+    cache = FeatureCache()
+    router = build_router(settings, llm, cache)
+    live_head = build_live_head(settings, llm, graph, router, cache)
     return Services(
-        settings=settings, llm=llm, graph=graph, router=build_router(settings, llm),
+        settings=settings, llm=llm, graph=graph, router=router,
         planner=build_planner(settings, llm, graph),
-        qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens),
+        qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens), live_head=live_head,
     )

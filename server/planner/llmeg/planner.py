@@ -120,9 +120,10 @@ class LLMEGPlanner:
                                                  self.subtask_for(selection, subtasks, api), api)) for api in nodes]
 
     # -- planning --------------------------------------------------------------------------------
-    def plan(self, request: str, adapter: str | None = None) -> PlannerOutput:
+    def plan(self, request: str, adapter: str | None = None, *, check_live: bool = True) -> PlannerOutput:
+        """A plan for ``request``; ``check_live=False`` when the caller has already run the live check."""
         t0 = time.perf_counter()
-        if self.live is not None and (api := self.live.detect(request)) is not None:
+        if check_live and self.live is not None and (api := self.live.detect(request)) is not None:
             return live_control_output(self.graph, request, api, self.method, (time.perf_counter() - t0) * 1e3)
         t1 = time.perf_counter()
         subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks, max_new_tokens=self.subtask_tokens,

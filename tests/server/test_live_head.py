@@ -1,0 +1,122 @@
+"""The trained live-command head: shipped behaviour, its place in ``Services.plan``, the shared feature cache,
+the checkpoint round trip and a small real training run."""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import pytest
+import torch
+
+from server.planner.live_head import LIVE_CLASSES, SHIPPED, STOP_DIRECTION, LiveCommandHead, LiveHeadCheckpoint
+from server.router.hidden_state import FeatureCache, HiddenStateRouter
+from server.router.prompted import PromptedRouter
+from server.services import Services, build_live_head
+from shared.routing import Intent
+
+pytestmark = pytest.mark.model
+
+
+class CountingLLM:
+    """The real backend, counting hidden-state forwards (every other call passes straight through)."""
+
+    def __init__(self, inner: object) -> None:
+        self.inner = inner
+        self.hidden_calls = 0
+        self._lock = threading.Lock()
+
+    def hidden_states(self, texts, layers):  # type: ignore[no-untyped-def]
+        with self._lock:
+            self.hidden_calls += 1
+        return self.inner.hidden_states(texts, layers)  # type: ignore[attr-defined]
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self.inner, name)
+
+
+@pytest.fixture(scope="module")
+def head(services: Services) -> LiveCommandHead:
+    assert isinstance(services.live_head, LiveCommandHead), "the shipped live head must be in use by default"
+    return services.live_head
+
+
+def test_shipped_checkpoint_describes_itself(services: Services) -> None:
+    ckpt = LiveHeadCheckpoint.load(SHIPPED)
+    assert ckpt.classes == LIVE_CLASSES and ckpt.hidden_size == services.llm.hidden_size
+    assert isinstance(services.router, HiddenStateRouter) and ckpt.layer == services.router.checkpoint.layer
+    assert 0.5 <= ckpt.threshold <= 1.0
+    test = ckpt.metrics["test"]  # confident fires are right; the rest falls back to the detector
+    assert test["live_precision"] >= 0.98 and test["live_recall"] > 0.4 and test["false_live_rate_questions"] < 0.05
+
+
+def test_shipped_head_maps_live_commands_and_leaves_the_rest(head: LiveCommandHead) -> None:
+    assert head.detect("that hurts") == "decrease_force"
+    assert head.detect("pause for a moment") in STOP_DIRECTION
+    assert head.decision("stop").label in STOP_DIRECTION  # leans stop; below the threshold the detector decides
+    assert head.detect("Scan my liver please") is None
+    assert head.detect("What does a hypoechoic thyroid nodule mean?") is None
+
+
+def test_plan_for_pain_is_one_decrease_force_step(services: Services) -> None:
+    result = services.plan("that hurts")
+    assert [s.api for s in result.plan.steps] == ["decrease_force"] and result.plan.edges == []
+    assert result.route.intent == Intent.robot and result.plan.intent == "robot" and result.valid
+    assert "live_check" in result.timings_ms and "decompose" not in result.timings_ms
+
+
+def test_a_bare_stop_is_one_stop_direction_step(services: Services) -> None:
+    result = services.plan("stop")
+    assert [s.api for s in result.plan.steps][:1] and result.plan.steps[0].api in STOP_DIRECTION
+    assert len(result.plan.steps) == 1 and result.route.intent == Intent.robot
+    assert "decompose" not in result.timings_ms
+
+
+def test_routing_and_live_check_share_one_forward(services: Services, head: LiveCommandHead) -> None:
+    counting = CountingLLM(services.llm)
+    cache = FeatureCache()
+    router = HiddenStateRouter(counting, services.router.checkpoint, cache=cache)  # type: ignore[arg-type]
+    live = LiveCommandHead(counting, head.checkpoint, cache=cache)  # type: ignore[arg-type]
+    fresh = Services(**{**services.__dict__, "router": router, "live_head": live})
+    fresh.plan("ouch, that hurts")
+    assert counting.hidden_calls == 1
+    fresh.plan("What does a hypoechoic thyroid nodule mean?")  # the qa path: live check + route
+    assert counting.hidden_calls == 2 and cache.hits >= 2
+
+
+def test_no_head_with_the_zero_shot_router(services: Services) -> None:
+    settings = services.settings.model_copy(update={"router": services.settings.router.model_copy(
+        update={"method": "zero-shot"})})
+    assert build_live_head(settings, services.llm, services.graph, PromptedRouter(services.llm)) is None
+
+
+def test_checkpoint_round_trip_gives_identical_probabilities(services: Services, head: LiveCommandHead,
+                                                             tmp_path: Path) -> None:
+    path = tmp_path / "live.pt"
+    head.checkpoint.save(path)
+    cache = FeatureCache()
+    texts = ["that hurts", "Scan my liver please"]
+    before = LiveCommandHead(services.llm, head.checkpoint, cache=cache).probabilities(texts)
+    after = LiveCommandHead(services.llm, LiveHeadCheckpoint.load(path), cache=cache).probabilities(texts)
+    assert torch.equal(before, after)
+
+
+def test_training_runs_end_to_end(services: Services, tmp_path: Path) -> None:
+    from server.train.live import load_live_rows, load_probes, train_live
+
+    rows = load_live_rows()
+    small = []
+    for split, per_class in (("train", 6), ("val", 2), ("test", 2)):
+        for label in LIVE_CLASSES:
+            picked = [r for r in rows if r["split"] == split and r["label"] == label and len(r["text"]) < 60]
+            small += picked[:per_class * (3 if label == "none" else 1)]
+    small.append(next(r for r in rows if r["source"] == "question" and r["split"] == "test"))
+    out = tmp_path / "live.pt"
+    ckpt = train_live(services.llm, small, layer=20, probes=load_probes()[:4], epochs=5, phrases=("that hurts",),
+                      out=out)
+    assert out.is_file() and json.loads(out.with_suffix(".metrics.json").read_text())["n"]["train"] == 48
+    assert 0.5 <= ckpt.threshold <= 1.0 and set(ckpt.metrics["phrases"]) == {"that hurts"}
+    assert "false_live_rate_questions" in ckpt.metrics["test"] and ckpt.metrics["probes"]["n"] == 4
+    reloaded = LiveCommandHead(services.llm, LiveHeadCheckpoint.load(out))
+    assert reloaded.probabilities(["stop"]).shape == (1, len(LIVE_CLASSES))
