@@ -7,7 +7,11 @@ are live controls: those with no edges, which only ever form single-step plans. 
 if a live control explains the request best, the plan is that one step.
 
 Measured on the embedded model (``uspilot bench baselines``, 24 probes in data/probes/): live versus
-examination right for 83 %, the exact API for 63 %. The trained robot adapter supersedes this; the agent's own limits never depend on it.
+examination right for 83 %, the exact API for 63 %. By default (hidden-state router and the shipped
+head) the trained live-command head (server/planner/live_head.py) decides first, from the router's
+cached features (~20 ms with the forward, instead of ~100 ms here); this detector now runs only when the
+head's top class is a live API below its threshold, or without a head (no checkpoint, zero-shot router).
+The agent's own limits never depend on either.
 """
 
 from __future__ import annotations
