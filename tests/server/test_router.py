@@ -44,7 +44,8 @@ def test_routes_clear_requests(router: HiddenStateRouter, text: str, intent: Int
 
 
 def test_abstains_below_the_calibrated_confidence(router: HiddenStateRouter, services: Services) -> None:
-    strict = HiddenStateRouter(services.llm, dataclasses.replace(router.checkpoint, threshold=0.9999))
+    # A threshold no softmax can reach (the layer-6 router is ~1.0 sure of a plain scan request).
+    strict = HiddenStateRouter(services.llm, dataclasses.replace(router.checkpoint, threshold=1.01))
     result = strict.route("Scan the patient's liver and send the report to hepatology.")
     assert result.intent == Intent.unsure and result.adapter is None
     plan = Services(**{**services.__dict__, "router": strict}).plan("Scan the patient's liver.")
