@@ -189,7 +189,7 @@ def build_live_head(settings: Settings, llm: LLMBackend, graph: ApiGraph, router
         return None
     try:
         return LiveCommandHead(llm, LiveHeadCheckpoint.load(LIVE_HEAD_SHIPPED), cache=cache,
-                               apis=live_control_apis(graph))
+                               apis=live_control_apis(graph), stop_threshold=settings.planner.live_stop_threshold)
     except ValueError as exc:
         log.warning("live-command head not used (%s); the noisy-channel detector decides", exc)
         return None

@@ -85,6 +85,9 @@ class PlannerSettings(BaseModel):
     selection: Literal["channel", "direct"] = "channel"
     #: Plan "stop" / "that hurts" as their single live-control API instead of decomposing them.
     detect_live_commands: bool = True
+    #: The live-command head's confidence for stop-direction commands (interrupt, emergency stop, press
+    #: less), below its calibrated threshold on purpose: see ``LiveCommandHead.decide``.
+    live_stop_threshold: float = Field(default=0.9, ge=0.5, le=1.0)
     max_subtasks: int = Field(default=10, ge=1, le=20)
     subtask_tokens: int = Field(default=120, ge=16, le=512)
 

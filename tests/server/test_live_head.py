@@ -120,3 +120,22 @@ def test_training_runs_end_to_end(services: Services, tmp_path: Path) -> None:
     assert "false_live_rate_questions" in ckpt.metrics["test"] and ckpt.metrics["probes"]["n"] == 4
     reloaded = LiveCommandHead(services.llm, LiveHeadCheckpoint.load(out))
     assert reloaded.probabilities(["stop"]).shape == (1, len(LIVE_CLASSES))
+
+
+def test_stop_direction_fires_below_the_strict_threshold_motion_does_not(head: LiveCommandHead) -> None:
+    assert head.stop_threshold < head.threshold
+    k = {c: i for i, c in enumerate(head.classes)}
+    between = (head.stop_threshold + head.threshold) / 2
+
+    def probs(label: str, p: float) -> torch.Tensor:
+        out = torch.full((len(head.classes),), (1 - p) / (len(head.classes) - 1))
+        out[k[label]] = p
+        return out
+
+    assert head.decide(probs("decrease_force", between)).api == "decrease_force"
+    assert head.decide(probs("interrupt", between)).api == "interrupt"
+    assert head.decide(probs("increase_force", between)).api is None  # pressing harder needs certainty
+    assert head.decide(probs("continue", between)).api is None
+    assert head.decide(probs("decrease_force", head.stop_threshold - 0.01)).api is None
+    # The phrase the strict threshold used to miss: a patient in pain mid-scan.
+    assert head.detect("ouch, that hurts") == "decrease_force"
