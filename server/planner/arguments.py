@@ -7,10 +7,30 @@ admits. Every planner's output is validated against the graph afterwards in any 
 
 from __future__ import annotations
 
+import re
+from collections.abc import Sequence
 from typing import Any
 
-from server.planner.selection import Chooser
+from server.planner.selection import Chooser, spoken
 from shared.api_graph import ApiGraph
+
+
+def verbatim_value(subtask: str, values: Sequence[Any]) -> Any | None:
+    """The one enum value the subtask names word for word, or None (then the LLM chooses).
+
+    The subtask is what the likelihood chooser reads too, so when it spells exactly one value
+    ("… to curvilinear probe", "… to endocrinology department") that value is the choice, at no model
+    cost. A value whose words sit inside another value ("supine" in "supine neck extended") is never
+    taken this way, and neither is a subtask that names two values.
+    """
+    words = {v: spoken(v).strip().lower() for v in values}
+    named = [v for v, w in words.items() if re.search(rf"\b{re.escape(w)}\b", subtask.lower())]
+    if len(named) != 1:
+        return None
+    only = words[named[0]]
+    if any(only != w and re.search(rf"\b{re.escape(only)}\b", w) for w in words.values()):
+        return None
+    return named[0]
 
 
 def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api: str) -> dict[str, Any]:
@@ -19,7 +39,9 @@ def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api
     args: dict[str, Any] = {}
     for name, prop in schema.get("properties", {}).items():
         if "enum" in prop:
-            args[name] = chooser.choose_value(request, subtask, api, name, prop["enum"])
+            named = verbatim_value(subtask, prop["enum"])
+            args[name] = named if named is not None else chooser.choose_value(request, subtask, api, name,
+                                                                              prop["enum"])
         elif "default" in prop:
             args[name] = prop["default"]
         elif name in required and "minimum" in prop and "maximum" in prop:
