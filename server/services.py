@@ -102,7 +102,19 @@ class Services:
             self.llm.close()
 
     def route(self, text: str) -> RouteResult:
-        return self.router.route(check_request_text(text))
+        """The router's decision, overridden to robot when the live-command head is sure the text is a
+        live control (the same override as :meth:`plan`, so /route and /plan agree on "that hurts").
+        Only the head is consulted here: it reads the router's own cached features, so it is free."""
+        text = check_request_text(text)
+        route = self.router.route(text)
+        if self.live_head is not None and route.intent != Intent.robot and self.live_head.detect(text) is not None:
+            return self._live_route(route)
+        return route
+
+    def _live_route(self, route: RouteResult) -> RouteResult:
+        adapter = CLASS_ADAPTER["robot"] if CLASS_ADAPTER["robot"] in self.llm.adapters else "base"
+        return RouteResult(intent=Intent.robot, scores=route.scores, adapter=adapter,
+                           method=f"{route.method}+{self.live_head.method}")  # type: ignore[union-attr]
 
     def answer(self, text: str) -> Answer:
         return self.qa.answer(check_request_text(text))
@@ -134,9 +146,7 @@ class Services:
         timings["route"] = (time.perf_counter() - t0) * 1e3
         if live_api is not None:
             if route.intent != Intent.robot:
-                adapter = CLASS_ADAPTER["robot"] if CLASS_ADAPTER["robot"] in self.llm.adapters else "base"
-                route = RouteResult(intent=Intent.robot, scores=route.scores, adapter=adapter,
-                                    method=f"{route.method}+{self.live_head.method}")
+                route = self._live_route(route)
             out = live_control_output(self.graph, text, live_api, self.planner.method, timings["live_check"])
         elif route.intent != Intent.robot:
             plan = Plan(request=text, graph_id=self.graph.graph_id, intent=Intent.qa.value,

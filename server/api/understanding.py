@@ -52,7 +52,7 @@ def _plan_audit(out: dict[str, Any]) -> dict[str, Any]:
 async def route(body: TextRequest, services: ServicesDep, who: ViewerDep, audit: AuditDep,
                 metrics: MetricsDep) -> RouteResponse:
     text = valid_text(body.text)
-    out = await _timed("route", services.router.route, text)
+    out = await _timed("route", services.route, text)
     metrics.observe_stages("route", out["timings_ms"])
     # Routing changes nothing, so the request and its route are audited together, in one round trip.
     await audit.record_many([("request", {"endpoint": "/route", "text": text}),

@@ -3,6 +3,8 @@ the checkpoint round trip and a small real training run."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import threading
 from pathlib import Path
@@ -139,3 +141,14 @@ def test_stop_direction_fires_below_the_strict_threshold_motion_does_not(head: L
     assert head.decide(probs("decrease_force", head.stop_threshold - 0.01)).api is None
     # The phrase the strict threshold used to miss: a patient in pain mid-scan.
     assert head.detect("ouch, that hurts") == "decrease_force"
+
+
+def test_route_agrees_with_plan_on_a_live_command(services: Services) -> None:
+    # A router that abstains on everything: the head alone turns a live command into a robot route.
+    strict = HiddenStateRouter(services.llm, dataclasses.replace(services.router.checkpoint, threshold=1.01),
+                               cache=services.router.cache)
+    abstaining = Services(**{**services.__dict__, "router": strict})
+    routed = abstaining.route("that hurts")
+    assert routed.intent.value == "robot" and routed.method == "hidden-state-mlp+live-head-mlp"
+    assert abstaining.plan("that hurts").route.intent.value == "robot"
+    assert abstaining.route("What does an enlarged spleen mean?").intent.value == "unsure"  # not a live command
