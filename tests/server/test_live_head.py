@@ -4,7 +4,6 @@ the checkpoint round trip and a small real training run."""
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import threading
 from pathlib import Path
