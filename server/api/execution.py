@@ -59,6 +59,17 @@ def robot_errors(exc: Exception) -> HTTPException:
     raise exc
 
 
+#: Robots whose heartbeat age /metrics reports; bounded, since a robot id in a URL is client input and
+#: every one would become a metric label.
+MAX_ROBOTS_REPORTED = 64
+
+
+def note_robot(request: Request, robot_id: str) -> None:
+    seen: set[str] = request.app.state.robots_seen
+    if robot_id in seen or len(seen) < MAX_ROBOTS_REPORTED:
+        seen.add(robot_id)
+
+
 async def start_session(request: Request, link: RobotLink, audit: AuditLog, who: Principal, plan: Plan,
                         robot_id: str | None) -> Session:
     """Publish a plan, audit it, and time the agent's acknowledgement in the background."""
@@ -68,7 +79,7 @@ async def start_session(request: Request, link: RobotLink, audit: AuditLog, who:
         if isinstance(exc, (PlanValidationError, RobotLatchedError, RobotOfflineError)):
             await audit.record("refused", who.name, path=request.url.path, plan_id=plan.plan_id, reason=str(exc))
         raise robot_errors(exc) from exc
-    request.app.state.robots_seen.add(session.robot_id)
+    note_robot(request, session.robot_id)
     await audit.record("execution", who.name, session_id=session.session_id, robot_id=session.robot_id,
                        plan_id=plan.plan_id, idempotency_key=session.idempotency_key,
                        apis=[s.api for s in plan.steps])
@@ -94,7 +105,7 @@ async def audited_control(request: Request, link: RobotLink, audit: AuditLog, wh
         out = await link.control(robot_id, action, delta_n, reason)
     except Exception as exc:
         raise robot_errors(exc) from exc
-    request.app.state.robots_seen.add(out["robot_id"])
+    note_robot(request, out["robot_id"])
     await audit.record("control", who.name, robot_id=out["robot_id"], action=action, delta_n=delta_n,
                        command_id=out["command_id"], reason=reason[:300])
     return out
