@@ -52,8 +52,9 @@ class LLMSettings(BaseModel):
     openai_timeout_s: float = Field(default=60.0, gt=0)
     #: Prompt-lookup decoding for single-sequence greedy generation: how many tokens to draft from the
     #: prompt's n-grams (0 = off). Decompositions come out identical to plain greedy and ~3.4x faster here;
-    #: free text may differ where bf16 leaves a near-tie.
-    prompt_lookup_tokens: int = Field(default=10, ge=0, le=64)
+    #: free text may differ where bf16 leaves a near-tie. 20 drafts: 1.58 s a decomposition vs 1.81 s with
+    #: 10 and 1.74 s with 40 (where 2 of 12 outputs drifted), 12 Instruction Set requests.
+    prompt_lookup_tokens: int = Field(default=20, ge=0, le=64)
     #: A generation is never allowed to run unbounded.
     max_new_tokens: int = Field(default=160, ge=1, le=2048)
     max_input_tokens: int = Field(default=2048, ge=64)
