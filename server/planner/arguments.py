@@ -33,15 +33,26 @@ def verbatim_value(subtask: str, values: Sequence[Any]) -> Any | None:
     return named[0]
 
 
-def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api: str) -> dict[str, Any]:
+def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api: str,
+              carried: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Arguments for ``api`` from its subtask, in this order for an enumerated one: the value the
+    subtask names verbatim; else the value an earlier step of the same plan chose for a parameter of
+    the same name (``carried``, updated here), since one examination is of one organ: a vague
+    "Segment the area" after "detect the gallbladder" means the gallbladder; else the likelihood choice.
+    """
     schema = graph.spec(api).params
     required = set(schema.get("required", []))
     args: dict[str, Any] = {}
     for name, prop in schema.get("properties", {}).items():
         if "enum" in prop:
-            named = verbatim_value(subtask, prop["enum"])
-            args[name] = named if named is not None else chooser.choose_value(request, subtask, api, name,
-                                                                              prop["enum"])
+            value = verbatim_value(subtask, prop["enum"])
+            if value is None and carried is not None and carried.get(name) in prop["enum"]:
+                value = carried[name]
+            if value is None:
+                value = chooser.choose_value(request, subtask, api, name, prop["enum"])
+            args[name] = value
+            if carried is not None:
+                carried[name] = value
         elif "default" in prop:
             args[name] = prop["default"]
         elif name in required and "minimum" in prop and "maximum" in prop:

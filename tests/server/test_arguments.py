@@ -46,3 +46,17 @@ def test_fill_args_asks_the_chooser_only_when_the_subtask_is_unclear(ultrasound_
     assert named == {"probe": "curvilinear"} and chooser.asked == []
     vague = fill_args(chooser, ultrasound_graph, "scan my belly", "Pick a probe for the belly", "change_probe")
     assert chooser.asked == ["probe"] and vague == {"probe": "linear"}
+
+
+def test_a_vague_later_step_keeps_the_organ_an_earlier_step_chose(ultrasound_graph: ApiGraph) -> None:
+    chooser = RecordingChooser()
+    carried: dict[str, Any] = {}
+    first = fill_args(chooser, ultrasound_graph, "my belly hurts", "Use camera to detect the gallbladder area",
+                      "detect_organ", carried)
+    later = fill_args(chooser, ultrasound_graph, "my belly hurts", "Segment fat area from the image",
+                      "segment_organ", carried)
+    assert first == later == {"organ": "gallbladder"} and chooser.asked == []
+    named = fill_args(chooser, ultrasound_graph, "liver then kidney", "Segment the kidney", "segment_organ", carried)
+    assert named == {"organ": "kidney"} and carried["organ"] == "kidney"  # a named organ always wins
+    alone = fill_args(chooser, ultrasound_graph, "x", "Segment fat area from the image", "segment_organ")
+    assert chooser.asked == ["organ"] and alone == {"organ": "carotid_artery"}  # no plan context: the chooser

@@ -116,8 +116,10 @@ class LLMEGPlanner:
         return subtasks[int(torch.argmax(column))]
 
     def calls(self, request: str, subtasks: Sequence[str], selection: Selection, nodes: Sequence[str]) -> list[ApiCall]:
+        carried: dict = {}  # one plan, one organ: see fill_args
         return [ApiCall(api=api, args=fill_args(self.chooser, self.graph, request,
-                                                 self.subtask_for(selection, subtasks, api), api)) for api in nodes]
+                                                 self.subtask_for(selection, subtasks, api), api, carried))
+                for api in nodes]
 
     # -- planning --------------------------------------------------------------------------------
     def plan(self, request: str, adapter: str | None = None, *, check_live: bool = True) -> PlannerOutput:
