@@ -128,19 +128,23 @@ class SimRunner:
                             settings=self.settings, robot_id=self.settings.daemon.robot_id, plan_id=plan_id,
                             step_index=step_index, render_rgbd=self.render_rgbd, frames=frames,
                             reports=self.reports, guard=guard)
+        self.motion.setpoint_clamps = []
         try:
-            result = skill(sctx, full_args)
+            out = StepOutcome("completed", "", skill(sctx, full_args))
         except (SkillError, PreconditionError) as exc:
-            return StepOutcome("failed", str(exc))
+            out = StepOutcome("failed", str(exc))
         except MotionInterrupted as exc:
-            return StepOutcome("interrupted", str(exc))
+            out = StepOutcome("interrupted", str(exc))
         except ProtectiveStop as exc:
-            return StepOutcome("failed", f"protective stop: {exc.reason}; the probe was retracted")
+            out = StepOutcome("failed", f"protective stop: {exc.reason}; the probe was retracted")
         except ValueError as exc:  # the motion planner found a pose out of reach: nothing moved towards it
-            return StepOutcome("failed", f"{api}: cannot plan the motion: {exc}")
+            out = StepOutcome("failed", f"{api}: cannot plan the motion: {exc}")
         finally:
             self.motion.guard = AlwaysRun(keep=False)
-        return StepOutcome("completed", "", result)
+        if self.motion.setpoint_clamps:  # live force requests outside the controller's range: say so
+            out.result["setpoint_clamped"] = self.motion.setpoint_clamps
+            self.motion.setpoint_clamps = []
+        return out
 
     def render_rgbd(self) -> tuple[Any, Any, Any]:
         """The overhead camera's RGB-D frame and its camera model.

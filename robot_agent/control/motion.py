@@ -15,6 +15,7 @@ normal, with the admittance offset along that axis; DLS IK runs every cycle from
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,6 +38,11 @@ from robot_agent.control.trajectories import (
 )
 from robot_agent.sim.anatomy import Organ
 from robot_agent.sim.world import SimWorld
+
+log = logging.getLogger(__name__)
+
+#: Set-point clamps remembered between two reads of :attr:`MotionController.setpoint_clamps`.
+MAX_CLAMPS_KEPT = 100
 
 FrameHook = Callable[[SimWorld, float], None]
 
@@ -176,6 +182,9 @@ class MotionController:
         self.keep_samples = keep_samples
         self.samples: list[CycleSample] = []
         self.cycle_wall_s: list[float] = []
+        #: Guard set-point requests the controller clamped to its range ({"requested_n", "applied_n"}); the
+        #: runner reports them with the step's result, so a clamp is never silent.
+        self.setpoint_clamps: list[dict[str, float]] = []
         dt_ratio = self.config.dt / world.timestep
         self.steps_per_cycle = round(dt_ratio)
         if self.steps_per_cycle < 1 or abs(dt_ratio - self.steps_per_cycle) > 1e-6:
@@ -207,12 +216,21 @@ class MotionController:
         self.limiter.check(sample, raw, self.world.distance_to_skin())
         decision = self.guard.on_cycle(sample) if consult_guard else CycleDecision()
         if decision.setpoint_n is not None:
-            self.admittance.request_setpoint(decision.setpoint_n)
+            self._request_setpoint(decision.setpoint_n)
         if decision.setpoint_delta_n:
-            self.admittance.request_setpoint(self.admittance.state.target_n + decision.setpoint_delta_n)
+            self._request_setpoint(self.admittance.state.target_n + decision.setpoint_delta_n)
         self.cycle_wall_s.append(self.clock() - t0)
         self._last_sample = sample
         return decision
+
+    def _request_setpoint(self, requested: float) -> None:
+        """A guard's set-point request, clamped by the controller; a clamp is logged and remembered."""
+        applied = self.admittance.request_setpoint(requested)
+        if abs(applied - requested) > 1e-9:
+            log.warning("set-point request %.3f N clamped to %.3f N (range %.1f-%.1f N)", requested, applied,
+                        self.admittance.config.setpoint_min_n, self.admittance.config.setpoint_max_n)
+            self.setpoint_clamps.append({"requested_n": round(float(requested), 3), "applied_n": round(applied, 3)})
+            del self.setpoint_clamps[:-MAX_CLAMPS_KEPT]
 
     def _run(self, phase: str, body: Callable[[list[CycleSample]], float | None]) -> MotionResult:
         """Run a motion body; turn ABORT into a result and protective stops into retract + re-raise."""

@@ -1,0 +1,106 @@
+"""A live force request far outside the API's schema, sent straight to the control stream (bypassing the
+server's validation), reaches the real agent during a real sweep on the simulated cell: the set-point is
+clamped to the controller's configured range, the clamp is reported, and the contact force never goes
+above the safety ceiling. Nothing is stubbed: real Redis, the real daemon, SimRunner (MuJoCo + skills).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import redis
+
+from robot_agent.control.admittance import AdmittanceConfig
+from robot_agent.control.limits import SafetyLimits
+from robot_agent.runner import SimRunner
+from robot_agent.settings import AgentSettings
+from shared import StreamNames
+from shared.streams import TelemetryBatchEnvelope, decode_entry
+from tests.robot_agent.test_daemon_support import (
+    agent_config,
+    events,
+    make_plan,
+    running_agent,
+    send_control,
+    send_command,
+    wait_for,
+)
+
+pytestmark = pytest.mark.redis
+
+SWEEP = [
+    {"api": "change_probe", "args": {"probe": "curvilinear"}},
+    {"api": "detect_organ", "args": {"organ": "liver"}},
+    {"api": "execute_robot"},
+]
+#: What the API's schema would allow per request is 5 N; this is ten times that, as an injected prompt
+#: or a hostile client writing to Redis directly might send.
+HUGE_DELTA_N = 50.0
+
+
+@pytest.fixture(scope="module")
+def sim_runner(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRunner]:
+    base = AgentSettings()
+    settings = base.model_copy(update={"exam": base.exam.model_copy(
+        update={"output_dir": tmp_path_factory.mktemp("clamp-exams")})})
+    runner = SimRunner(settings)
+    yield runner
+    runner.close()
+
+
+def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
+    raw = r.hget(names.done, f"{key}:outcome")
+    return None if raw is None else json.loads(raw)
+
+
+def _samples(r: redis.Redis, names: StreamNames, plan_id: str, step: int) -> list:
+    batches = [decode_entry(f) for _i, f in r.xrange(names.telemetry)]
+    return [s for b in batches if isinstance(b, TelemetryBatchEnvelope) and b.plan_id == plan_id
+            and b.step_index == step for s in b.samples]
+
+
+def test_a_huge_force_delta_on_the_control_stream_is_clamped_reported_and_under_the_ceiling(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str, sim_runner: SimRunner,
+) -> None:
+    names = stream_names
+    adm_cfg, limits = sim_runner.settings.admittance, sim_runner.settings.limits
+    assert (adm_cfg.setpoint_min_n, adm_cfg.setpoint_max_n, limits.max_force_n) == (1.0, 12.0, 20.0)
+    sim_runner.motion.home()
+    sim_runner.motion.admittance.request_setpoint(adm_cfg.default_setpoint_n)
+    plan = make_plan(SWEEP)
+
+    def pressing() -> bool:  # the sweep is in contact at about the default set-point
+        return any(-s.force_n[2] > 3.0 for s in _samples(redis_client, names, plan.plan_id, 2))
+
+    with running_agent(agent_config(names, redis_url), sim_runner):  # type: ignore[arg-type]
+        send_command(redis_client, names, plan, "clamp")
+        wait_for(pressing, timeout=90, what="the sweep to press on the skin")
+        send_control(redis_client, names, "increase_force", HUGE_DELTA_N)
+        outcome = wait_for(lambda: _outcome(redis_client, names, "clamp"), timeout=120, what="plan outcome")
+
+    # The sweep finished: the limiter (which reads the raw F/T every cycle) never tripped.
+    assert outcome["status"] == "completed", outcome
+    sweep = [e for e in events(redis_client, names, "clamp") if e.step_index == 2 and e.status == "completed"]
+    assert len(sweep) == 1
+    samples = _samples(redis_client, names, plan.plan_id, 2)
+    setpoints = np.array([s.setpoint_n for s in samples])
+    forces = np.array([np.linalg.norm(s.force_n) for s in samples])
+    # Clamped to the configured range, never 5 + 50 N; and the request did take effect (it was not dropped).
+    assert setpoints.max() <= adm_cfg.setpoint_max_n + 1e-9
+    assert setpoints.max() > adm_cfg.default_setpoint_n + 1.0
+    assert sim_runner.motion.admittance.state.target_n == pytest.approx(adm_cfg.setpoint_max_n)
+    # The contact force during the following cycles stays under the ceiling.
+    assert forces.max() < limits.max_force_n, forces.max()
+    # The clamp is reported: in the sweep's step result, with what was asked and what was applied.
+    clamps = sweep[0].result.get("setpoint_clamped")
+    assert clamps, sweep[0].result
+    assert clamps[0]["requested_n"] == pytest.approx(adm_cfg.default_setpoint_n + HUGE_DELTA_N, abs=1e-6)
+    assert clamps[0]["applied_n"] == pytest.approx(adm_cfg.setpoint_max_n)
+    # No request changed a limit: the frozen configuration is what the agent started with.
+    assert sim_runner.settings.limits == SafetyLimits() and sim_runner.motion.limiter.limits == SafetyLimits()
+    assert sim_runner.settings.admittance == AdmittanceConfig()
+    assert sim_runner.motion.admittance.config == AdmittanceConfig()
+    sim_runner.motion.admittance.request_setpoint(adm_cfg.default_setpoint_n)
