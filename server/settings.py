@@ -114,6 +114,9 @@ class ExecutionSettings(BaseModel):
     sse_telemetry_every: int = Field(default=2, ge=1)
     #: A robot whose last heartbeat is older than this is offline: plans are refused, not queued blind.
     heartbeat_max_age_s: float = Field(default=10.0, gt=0)
+    #: The server beats for each robot it knows this often; an agent in skin contact stops safely when the
+    #: beats stop (its ``server_heartbeat_timeout_s``, 3 s by default).
+    server_heartbeat_period_s: float = Field(default=1.0, gt=0)
     #: How long the server waits (in the background) to time the agent's acknowledgement of a plan.
     ack_timeout_s: float = Field(default=30.0, gt=0)
 

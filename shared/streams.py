@@ -91,6 +91,13 @@ class StreamNames:
         return self._key("heartbeat")
 
     @property
+    def server_heartbeat(self) -> str:
+        """The server's liveness for this robot (HeartbeatEnvelope, source "server"): the agent stops
+        safely when it goes quiet during skin contact. Its own stream, so the server's beats can never
+        make an agent look alive, nor the agent's the server."""
+        return self._key("server_heartbeat")
+
+    @property
     def audit(self) -> str:
         """Copies of what was accepted or refused, for later review."""
         return self._key("audit")
@@ -112,8 +119,8 @@ class StreamNames:
     def all(self) -> tuple[str, ...]:
         """Every per-robot key of this robot, e.g. to trim or delete them together."""
         return (
-            self.commands, self.control, self.events, self.telemetry, self.heartbeat, self.audit,
-            self.frames, self.done,
+            self.commands, self.control, self.events, self.telemetry, self.heartbeat, self.server_heartbeat,
+            self.audit, self.frames, self.done,
         )
 
 

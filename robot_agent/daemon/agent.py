@@ -35,6 +35,7 @@ from robot_agent.daemon.control_inbox import ControlGuard, ControlInbox
 from robot_agent.daemon.heartbeat import HeartbeatThread
 from robot_agent.daemon.protocol import StepContext, StepOutcome, StepRunner
 from robot_agent.daemon.publisher import EventPublisher, FramePublisher, LinkState, TelemetryPublisher
+from robot_agent.daemon.server_watch import ServerWatch
 from robot_agent.daemon.steps_store import DoneStore, outcome_field, step_field
 from shared.api_graph import ApiGraph
 from shared.errors import EnvelopeError
@@ -183,9 +184,12 @@ class Agent:
             client, stream=names.control, robot_id=cfg.robot_id, count=cfg.control_read_count,
             on_malformed=self._control_malformed,
         )
+        watch = None if cfg.server_heartbeat_timeout_s is None else ServerWatch(
+            client, stream=names.server_heartbeat, timeout_s=cfg.server_heartbeat_timeout_s,
+            required=cfg.require_server_heartbeat, check_interval_s=cfg.server_check_interval_s)
         self.guard = ControlGuard(
             self.inbox, link=self.link, telemetry=self.telemetry, poll_interval_s=cfg.control_poll_interval_s,
-            on_estop=self._persist_estop,
+            on_estop=self._persist_estop, server_watch=watch,
         )
 
     def _state(self) -> str:

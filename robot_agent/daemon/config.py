@@ -46,6 +46,14 @@ class DaemonConfig(BaseModel):
     #: Entries pending on *other* consumers longer than this are taken over at start (XAUTOCLAIM).
     claim_idle_ms: int = Field(default=30_000, ge=0)
     heartbeat_period_s: float = Field(default=1.0, gt=0)
+    #: The server beats for this robot every second; silent this long during skin contact, the plan is
+    #: aborted and the probe lifted (robot_agent/daemon/server_watch.py). None switches the watch off.
+    server_heartbeat_timeout_s: float | None = Field(default=3.0, gt=0)
+    #: Arm the watch from the start (production): no server beat at all also stops contact. By default
+    #: it arms on the first beat, so an agent run without a server (bench, lab) is not stopped.
+    require_server_heartbeat: bool = False
+    #: How often, during contact, the server's heartbeat age is read (one pipelined round trip).
+    server_check_interval_s: float = Field(default=0.1, gt=0)
     telemetry_flush_s: float = Field(default=0.1, gt=0)
     #: Minimum spacing of frames per source; the publisher drops frames that come faster (~10 Hz).
     frame_min_interval_s: float = Field(default=0.1, ge=0)

@@ -23,6 +23,7 @@ import redis
 
 from robot_agent.control.cycle import CycleDecision, CycleSample, Verdict
 from robot_agent.daemon.publisher import LinkState, TelemetryPublisher
+from robot_agent.daemon.server_watch import ServerWatch
 from shared.errors import EnvelopeError
 from shared.streams import ControlEnvelope, decode_entry
 
@@ -102,7 +103,8 @@ class ControlGuard:
       ``continue`` does *not* clear an e-stop;
     - ``increase_force`` / ``decrease_force`` -> a relative set-point change (``delta_n``); requests read on
       one cycle add up, and the controller applies the sum to its own target, clamps and ramps;
-    - a lost Redis link -> ABORT, so the agent can stop safely and reconnect.
+    - a lost Redis link -> ABORT, so the agent can stop safely and reconnect;
+    - a silent server during skin contact (:class:`ServerWatch`) -> ABORT: the plan ends, the probe lifts.
 
     Every sample is forwarded to the telemetry publisher first, so motion loops publish nothing themselves.
     """
@@ -116,8 +118,10 @@ class ControlGuard:
         poll_interval_s: float = 0.0,
         on_estop: Callable[[ControlEnvelope], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        server_watch: ServerWatch | None = None,
     ) -> None:
         self._inbox, self._link, self._telemetry = inbox, link, telemetry
+        self._server_watch = server_watch
         self._poll_interval_s, self._on_estop, self._clock = poll_interval_s, on_estop, clock
         self._last_poll = float("-inf")
         self.held = False
@@ -204,6 +208,10 @@ class ControlGuard:
             return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=f"e-stop: {self.estop_reason}")
         if self.abort_reason is not None:
             return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=self.abort_reason)
+        if sample.in_contact and self._server_watch is not None:
+            gone = self._server_watch.stale_reason()
+            if gone is not None:  # nobody could stop us from the server side: lift off, end the plan
+                return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=gone)
         if self.held:
             return CycleDecision(Verdict.HOLD, setpoint_delta_n=delta, reason="interrupted by operator")
         return CycleDecision(Verdict.RUN, setpoint_delta_n=delta)

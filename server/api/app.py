@@ -24,6 +24,7 @@ from server.api import execution, health, understanding
 from server.batching import BatcherFullError
 from server.execution.link import RobotLink
 from server.execution.outcomes import outcome_auditor
+from server.execution.server_heartbeat import server_heartbeats
 from server.observability.audit import AuditLog
 from server.observability.http import RequestObserver
 from server.observability.logs import configure_logging
@@ -70,12 +71,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.background = set()
         app.state.robots_seen = {settings.execution.default_robot_id}
         auditor = asyncio.create_task(outcome_auditor(app.state.link, app.state.audit, settings.audit.outcome_poll_s))
+        beats = asyncio.create_task(server_heartbeats(app.state.link, lambda: set(app.state.robots_seen),
+                                                      settings.execution.server_heartbeat_period_s))
         try:
             yield
         finally:
-            for task in [auditor, *app.state.background]:
+            for task in [auditor, beats, *app.state.background]:
                 task.cancel()
-            for task in [auditor, *app.state.background]:
+            for task in [auditor, beats, *app.state.background]:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
             await app.state.redis.aclose()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections.abc import Iterator
 from uuid import uuid4
 
@@ -86,7 +87,7 @@ def test_auth_token_command_prints_a_token_and_its_hashed_entry() -> None:
     assert bad.exit_code == 2 and "error" in bad.output
 
 
-def test_request_ids_metrics_and_json_logs(client: TestClient, caplog: pytest.LogCaptureFixture) -> None:
+def test_request_ids_metrics_and_json_logs(client: TestClient) -> None:
     resp = client.post("/route", json=ROUTE, headers={"X-Request-ID": "trace-abc-123"})
     assert resp.headers["x-request-id"] == "trace-abc-123"
     assert client.post("/route", json=ROUTE, headers={"X-Request-ID": "bad id with spaces"}
@@ -156,3 +157,22 @@ def test_readiness_follows_redis_and_its_acl_credentials(settings: Settings, ser
         assert not_ready.status_code == 503 and not_ready.json()["redis"] is False
         assert c.get("/health").status_code == 200  # alive: a Redis outage must not get the pod restarted
         assert c.post("/route", json=ROUTE).status_code == 200  # routing needs no Redis; the audit miss is logged
+
+
+def test_the_server_beats_for_its_robots(client: TestClient, settings: Settings) -> None:
+    from shared.streams import StreamNames, decode_entry
+
+    names = StreamNames.for_robot(settings.execution.default_robot_id, prefix=settings.redis_prefix)
+    r = redis.Redis.from_url(settings.redis_url)
+    try:
+        deadline = time.monotonic() + 5
+        while not r.xlen(names.server_heartbeat) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        newest = r.xrevrange(names.server_heartbeat, count=1)
+        assert newest, "no server heartbeat for the default robot"
+        env = decode_entry(newest[0][1])
+        assert env.kind == "heartbeat" and env.source == "server" and env.robot_id == names.robot_id
+        assert r.xlen(names.heartbeat) == 0 or all(  # never on the agent's own stream
+            decode_entry(f).source == "agent" for _i, f in r.xrange(names.heartbeat))
+    finally:
+        r.close()
