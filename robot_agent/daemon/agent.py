@@ -189,7 +189,7 @@ class Agent:
             required=cfg.require_server_heartbeat, check_interval_s=cfg.server_check_interval_s)
         self.guard = ControlGuard(
             self.inbox, link=self.link, telemetry=self.telemetry, poll_interval_s=cfg.control_poll_interval_s,
-            on_estop=self._persist_estop, server_watch=watch,
+            on_estop=self._persist_estop, server_watch=watch, confirm_before_contact=cfg.confirm_before_contact,
         )
 
     def _state(self) -> str:

@@ -52,6 +52,9 @@ class DaemonConfig(BaseModel):
     #: Arm the watch from the start (production): no server beat at all also stops contact. By default
     #: it arms on the first beat, so an agent run without a server (bench, lab) is not stopped.
     require_server_heartbeat: bool = False
+    #: Hold each plan's approach above the skin until an operator sends ``continue`` (a person confirms
+    #: that the patient is ready before the probe touches them).
+    confirm_before_contact: bool = False
     #: How often, during contact, the server's heartbeat age is read (one pipelined round trip).
     server_check_interval_s: float = Field(default=0.1, gt=0)
     telemetry_flush_s: float = Field(default=0.1, gt=0)

@@ -104,7 +104,8 @@ class ControlGuard:
     - ``increase_force`` / ``decrease_force`` -> a relative set-point change (``delta_n``); requests read on
       one cycle add up, and the controller applies the sum to its own target, clamps and ramps;
     - a lost Redis link -> ABORT, so the agent can stop safely and reconnect;
-    - a silent server during skin contact (:class:`ServerWatch`) -> ABORT: the plan ends, the probe lifts.
+    - a silent server during skin contact (:class:`ServerWatch`) -> ABORT: the plan ends, the probe lifts;
+    - with ``confirm_before_contact``, the approach holds above the skin until a ``continue`` confirms it.
 
     Every sample is forwarded to the telemetry publisher first, so motion loops publish nothing themselves.
     """
@@ -119,9 +120,12 @@ class ControlGuard:
         on_estop: Callable[[ControlEnvelope], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
         server_watch: ServerWatch | None = None,
+        confirm_before_contact: bool = False,
     ) -> None:
         self._inbox, self._link, self._telemetry = inbox, link, telemetry
         self._server_watch = server_watch
+        self.confirm_before_contact = confirm_before_contact
+        self.contact_confirmed = False
         self._poll_interval_s, self._on_estop, self._clock = poll_interval_s, on_estop, clock
         self._last_poll = float("-inf")
         self.held = False
@@ -135,8 +139,10 @@ class ControlGuard:
     _APPLIED_KEEP = 100
 
     def begin_plan(self) -> None:
-        """Forget the previous plan's force requests (the controller starts each plan from its default)."""
+        """Forget the previous plan's force requests (the controller starts each plan from its default)
+        and its operator's confirmation of skin contact (each plan is confirmed anew)."""
         self._pending_delta = 0.0
+        self.contact_confirmed = False
 
     def request_abort(self, reason: str) -> None:
         """ABORT every cycle from now on (agent shutdown); not an e-stop, so nothing is latched in Redis."""
@@ -156,6 +162,7 @@ class ControlGuard:
             self.held = True
         elif env.action == "continue":
             self.held = False
+            self.contact_confirmed = True
         elif env.action == "estop":
             self.latch_estop(env.reason or "estop")
             if self._on_estop is not None:
@@ -214,4 +221,9 @@ class ControlGuard:
                 return CycleDecision(Verdict.ABORT, setpoint_delta_n=delta, reason=gone)
         if self.held:
             return CycleDecision(Verdict.HOLD, setpoint_delta_n=delta, reason="interrupted by operator")
+        if self.confirm_before_contact and not self.contact_confirmed and (sample.in_contact
+                                                                          or sample.phase == "approach"):
+            # Hold still above the skin until a person says go (a continue on the control stream).
+            return CycleDecision(Verdict.HOLD, setpoint_delta_n=delta,
+                                 reason="waiting for the operator to confirm skin contact (send continue)")
         return CycleDecision(Verdict.RUN, setpoint_delta_n=delta)

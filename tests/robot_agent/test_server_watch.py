@@ -86,3 +86,27 @@ def test_an_agent_in_contact_aborts_when_the_server_goes_quiet(redis_client: red
     assert runner.safe_stops  # the probe was lifted off
     step0 = [e for e in events(redis_client, stream_names, "quiet") if e.step_index == 0 and e.status == "interrupted"]
     assert step0 and "server heartbeat missing" in step0[0].detail
+
+
+def test_contact_waits_for_an_operator_confirmation_when_configured(redis_client: redis.Redis,
+                                                                   stream_names: StreamNames, redis_url: str) -> None:
+    from tests.robot_agent.test_daemon_support import send_control
+
+    held = {"n": 0}
+
+    def hook(ctx, n, decision) -> None:  # type: ignore[no-untyped-def]
+        if decision.verdict is Verdict.HOLD:
+            held["n"] += 1
+            if held["n"] == 20:  # the operator looks, then confirms
+                send_control(redis_client, stream_names, "continue")
+
+    runner = FakeRunner(cycles=10, cycle_s=0.002, hook=hook)
+    with running_agent(agent_config(stream_names, redis_url, confirm_before_contact=True), runner):
+        send_command(redis_client, stream_names, make_plan(CHAIN[:2]), "confirm")
+        raw = wait_for(lambda: redis_client.hget(stream_names.done, "confirm:outcome"), timeout=30, what="outcome")
+    assert json.loads(raw)["status"] == "completed"
+    step0 = [v for tag, _n, v, _ in runner.decisions if tag == "confirm:0"]
+    first_run = step0.index(Verdict.RUN)
+    assert first_run >= 20 and all(v is Verdict.HOLD for v in step0[:first_run])  # no contact before the go
+    step1 = [v for tag, _n, v, _ in runner.decisions if tag == "confirm:1"]
+    assert step1 and all(v is Verdict.RUN for v in step1)  # one confirmation per plan
