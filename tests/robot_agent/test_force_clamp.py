@@ -24,8 +24,8 @@ from tests.robot_agent.test_daemon_support import (
     events,
     make_plan,
     running_agent,
-    send_control,
     send_command,
+    send_control,
     wait_for,
 )
 
