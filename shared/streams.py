@@ -91,6 +91,12 @@ class StreamNames:
         return self._key("heartbeat")
 
     @property
+    def emergency(self) -> str:
+        """E-stops only (ControlEnvelope, action "estop"), sent here as well as on the control stream:
+        the agent reads it in the same poll, first, so a flood of control entries cannot delay one."""
+        return self._key("emergency")
+
+    @property
     def server_heartbeat(self) -> str:
         """The server's liveness for this robot (HeartbeatEnvelope, source "server"): the agent stops
         safely when it goes quiet during skin contact. Its own stream, so the server's beats can never
@@ -119,8 +125,8 @@ class StreamNames:
     def all(self) -> tuple[str, ...]:
         """Every per-robot key of this robot, e.g. to trim or delete them together."""
         return (
-            self.commands, self.control, self.events, self.telemetry, self.heartbeat, self.server_heartbeat,
-            self.audit, self.frames, self.done,
+            self.commands, self.control, self.emergency, self.events, self.telemetry, self.heartbeat,
+            self.server_heartbeat, self.audit, self.frames, self.done,
         )
 
 

@@ -182,7 +182,7 @@ class Agent:
         self.done = DoneStore(client, names.done)
         self.inbox = ControlInbox(
             client, stream=names.control, robot_id=cfg.robot_id, count=cfg.control_read_count,
-            on_malformed=self._control_malformed,
+            on_malformed=self._control_malformed, emergency_stream=names.emergency,
         )
         watch = None if cfg.server_heartbeat_timeout_s is None else ServerWatch(
             client, stream=names.server_heartbeat, timeout_s=cfg.server_heartbeat_timeout_s,

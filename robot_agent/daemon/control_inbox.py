@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -48,47 +49,74 @@ class ControlInbox:
         robot_id: str,
         count: int,
         on_malformed: MalformedHandler | None = None,
+        emergency_stream: str | None = None,
     ) -> None:
         self._r, self.stream, self._robot_id, self._count = client, stream, robot_id, count
         self._on_malformed = on_malformed
+        #: E-stops travel on a stream of their own as well: read in the same XREAD, applied before the
+        #: control entries, and COUNT is per stream, so no flood of control entries can hold one back.
+        self.emergency_stream = emergency_stream
         self.last_id = "0-0"
+        self.emergency_last_id = "0-0"
         self.polls = 0
+        self._seen: deque[str] = deque(maxlen=256)  # command ids applied: an e-stop sent on both paths once
 
     def start_at_latest(self) -> str:
         """Skip everything already in the stream ("$" resolved to a concrete id, so nothing sent between
         two polls is missed, which a literal "$" in a non-blocking XREAD would do)."""
         newest = self._r.xrevrange(self.stream, count=1)
         self.last_id = _text(newest[0][0]) if newest else "0-0"
+        if self.emergency_stream is not None:
+            newest = self._r.xrevrange(self.emergency_stream, count=1)
+            self.emergency_last_id = _text(newest[0][0]) if newest else "0-0"
         return self.last_id
 
+    def _cursors(self) -> dict[str, str]:
+        cursors = {}
+        if self.emergency_stream is not None:
+            cursors[self.emergency_stream] = self.emergency_last_id
+        cursors[self.stream] = self.last_id
+        return cursors
+
     def poll(self) -> list[ControlEnvelope]:
-        """Control entries that arrived since the last poll (at most ``count``); raises RedisError."""
+        """Control entries that arrived since the last poll (at most ``count`` per stream); raises RedisError."""
         self.polls += 1
-        return self.handle_reply(self._r.xread({self.stream: self.last_id}, count=self._count))
+        return self.handle_reply(self._r.xread(self._cursors(), count=self._count))
 
     def queue_poll(self, pipe: Any) -> None:
         """Add this poll's XREAD to a caller's pipeline (saves a round trip); pass the reply to
         :meth:`handle_reply`."""
         self.polls += 1
-        pipe.xread({self.stream: self.last_id}, count=self._count)
+        pipe.xread(self._cursors(), count=self._count)
 
     def handle_reply(self, reply: Any) -> list[ControlEnvelope]:
         out: list[ControlEnvelope] = []
-        for _stream, items in reply or []:
+        # The emergency stream's entries first, whatever order Redis replied in.
+        ordered = sorted(reply or [], key=lambda r: _text(r[0]) != self.emergency_stream)
+        for raw_stream, items in ordered:
+            emergency = _text(raw_stream) == self.emergency_stream
             for raw_id, fields in items:
                 entry_id = _text(raw_id)
-                self.last_id = entry_id
+                if emergency:
+                    self.emergency_last_id = entry_id
+                else:
+                    self.last_id = entry_id
                 try:
                     env = decode_entry(fields)
                     if not isinstance(env, ControlEnvelope):
                         raise EnvelopeError(f"a {env.kind!r} entry on the control stream")
                     if env.robot_id != self._robot_id:
                         raise EnvelopeError(f"control for robot {env.robot_id!r}, this is {self._robot_id!r}")
+                    if emergency and env.action != "estop":
+                        raise EnvelopeError(f"a {env.action!r} on the emergency stream, which carries e-stops only")
                 except EnvelopeError as exc:
                     log.warning("control entry %s refused: %s", entry_id, exc)
                     if self._on_malformed is not None:
                         self._on_malformed(entry_id, dict(fields), str(exc))
                     continue
+                if env.command_id in self._seen:
+                    continue
+                self._seen.append(env.command_id)
                 out.append(env)
         return out
 

@@ -195,7 +195,13 @@ class RobotLink:
                       reason: str = "") -> dict[str, Any]:
         names = self.names(robot_id)
         env = ControlEnvelope(robot_id=names.robot_id, action=action, delta_n=delta_n, reason=reason)
-        entry = await self.redis.xadd(names.control, encode_entry(env))
+        if action == "estop":  # its own path too: read first by the agent, never behind other controls
+            async with self.redis.pipeline(transaction=True) as tx:
+                tx.xadd(names.emergency, encode_entry(env))
+                tx.xadd(names.control, encode_entry(env))
+                _, entry = await tx.execute()
+        else:
+            entry = await self.redis.xadd(names.control, encode_entry(env))
         return {"robot_id": names.robot_id, "action": action, "delta_n": delta_n, "command_id": env.command_id,
                 "entry_id": entry.decode() if isinstance(entry, bytes) else str(entry)}
 

@@ -235,3 +235,14 @@ def test_a_viewer_may_stop_but_not_start_or_resume(app_client: TestClient, redis
     assert r.xlen(names.commands) == 0
     kinds = [e["kind"] for e in _audit(redis_url, prefix)]
     assert kinds.count("refused") >= 4
+
+
+def test_an_estop_goes_on_the_emergency_stream_too(app_client: TestClient, redis_url: str, prefix: str) -> None:
+    names = StreamNames.for_robot("robot-quiet", prefix=prefix)
+    r = redis.Redis.from_url(redis_url)
+    before = r.xlen(names.emergency)
+    sent = app_client.post("/robots/robot-quiet/control", json={"action": "estop", "reason": "test"}).json()
+    entries = r.xrange(names.emergency)[before:]
+    assert len(entries) == 1 and decode_entry(entries[0][1]).command_id == sent["command_id"]
+    app_client.post("/robots/robot-quiet/control", json={"action": "interrupt"})
+    assert r.xlen(names.emergency) == before + 1  # nothing but e-stops on that path
