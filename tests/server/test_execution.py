@@ -246,3 +246,32 @@ def test_an_estop_goes_on_the_emergency_stream_too(app_client: TestClient, redis
     assert len(entries) == 1 and decode_entry(entries[0][1]).command_id == sent["command_id"]
     app_client.post("/robots/robot-quiet/control", json={"action": "interrupt"})
     assert r.xlen(names.emergency) == before + 1  # nothing but e-stops on that path
+
+
+def test_a_server_restart_mid_scan_loses_nothing(settings: Settings, services, agent: Agent, redis_url: str,  # type: ignore[no-untyped-def]
+                                                 prefix: str) -> None:
+    """The server holds no state of its own: a replacement picks up a running session from Redis, and
+    the outcome is audited exactly once, by whichever server sees it end."""
+    app_settings = settings.model_copy(update={"redis_prefix": prefix})
+    with TestClient(create_app(app_settings), headers=bearer(OPERATOR_TOKEN)) as first:
+        session = first.post("/execute", json={"plan": _plan(THYROID)}).json()
+        deadline = time.monotonic() + 60
+        while first.get(f"/sessions/{session['session_id']}").json()["status"] == "queued":
+            assert time.monotonic() < deadline, "the agent never started the plan"
+            time.sleep(0.1)
+        assert first.get(f"/sessions/{session['session_id']}").json()["status"] == "running"
+    # The first server is gone mid-scan (its lifespan ended); the agent goes on under its own limits.
+    with TestClient(create_app(app_settings), headers=bearer(OPERATOR_TOKEN)) as second:
+        state = _wait_final(second, session["session_id"])
+        assert state["status"] == "completed" and [s["status"] for s in state["steps"]] == ["completed"] * 5
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            outcomes = [e for e in _audit(redis_url, prefix)
+                        if e["kind"] == "outcome" and e["body"]["session_id"] == session["session_id"]]
+            if outcomes:
+                break
+            time.sleep(0.2)
+        time.sleep(1.5)  # another poll or two of the auditor: still one entry
+        outcomes = [e for e in _audit(redis_url, prefix)
+                    if e["kind"] == "outcome" and e["body"]["session_id"] == session["session_id"]]
+        assert len(outcomes) == 1 and outcomes[0]["body"]["status"] == "completed"
