@@ -1,4 +1,4 @@
-"""The robot PC's commands, mounted into ``uspilot``: ``agent``, ``sim scan``, ``bench control|redis``.
+"""The robot PC's commands, mounted into ``uspilot``: ``agent``, ``sim scan``, ``bench control|redis|faults``.
 
 Imports stay inside the commands so ``uspilot --help`` (and the server's commands) never load MuJoCo.
 """
@@ -140,3 +140,44 @@ def bench_redis(
     if out:
         out.write_text(json.dumps(report, indent=2) + "\n")
     _emit(report)
+
+
+def bench_faults(
+    runs: Annotated[int, typer.Option(min=1, help="Repetitions per fault (random timing).")] = 20,
+    faults: Annotated[str | None, typer.Option(help="Comma-separated faults (default: all): kill_agent, "
+                                               "duplicate_commands, malformed_entries, pause_agent, "
+                                               "restart_redis.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the random fault timing.")] = 0,
+    redis_url: Annotated[str, typer.Option(help="Redis the agent and the bench use (keys under a fresh "
+                                                "prefix, deleted after).")] = "redis://127.0.0.1:6379/0",
+    as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object (progress on stderr).")
+                       ] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """Inject faults into a real agent process (SIGKILL, duplicates, malformed entries, SIGSTOP, Redis
+    restart): plans lost, steps run twice, time to the safe state. Exit 1 if anything was lost or repeated."""
+    import redis
+    from rich.console import Console
+
+    from robot_agent.daemon.faults import FAULTS
+    from robot_agent.daemon.faults import bench_faults as run
+
+    chosen = [f.strip() for f in faults.split(",") if f.strip()] if faults else None
+    unknown = [f for f in chosen or [] if f not in FAULTS]
+    if unknown:
+        _fail(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(FAULTS)}")
+    console = Console(stderr=True)
+    try:
+        report = run(runs, chosen, seed=seed, redis_url=redis_url,
+                     progress=lambda msg: console.print(f"[dim]faults[/dim] {msg}", highlight=False))
+    except (redis.RedisError, RuntimeError) as exc:
+        _fail(f"fault benchmark could not run: {exc}", EXIT_UNAVAILABLE)
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
+    bad = [name for name, r in report["faults"].items()
+           if r["plans_lost"] or r["steps_executed_twice"] or r["failures"]]
+    if bad and not as_json:
+        console.print(f"[red]faults with losses, repeats or failures: {', '.join(bad)}[/red]")
+    if bad:
+        raise typer.Exit(1)

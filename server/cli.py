@@ -38,6 +38,7 @@ app.command("agent")(robot_cli.agent)
 app.add_typer(robot_cli.sim_app, name="sim")
 bench_app.command("control")(robot_cli.bench_control)
 bench_app.command("redis")(robot_cli.bench_redis)
+bench_app.command("faults")(robot_cli.bench_faults)
 from server.loadtest import cli as loadtest_cli  # the load tester (server/loadtest/), light to import
 from server.security import cli as auth_cli  # noqa: E402
 

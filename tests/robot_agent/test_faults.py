@@ -1,0 +1,88 @@
+"""The fault-injection bench (robot_agent/daemon/faults.py, ``uspilot bench faults``): short runs of each
+fault against a real agent process on the real Redis; nothing may be lost or repeated."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from typer.testing import CliRunner
+
+from robot_agent.daemon import faults
+from server.cli import app as cli_app
+
+pytestmark = pytest.mark.redis
+
+REPORT_KEYS = {"runs", "plans_sent", "plans_lost", "steps_executed_twice", "time_to_safe_state_ms",
+               "max_contact_force_n", "failures"}
+
+
+def _assert_clean(report: dict, runs: int) -> None:
+    assert REPORT_KEYS <= set(report)
+    assert report["runs"] == runs and report["plans_sent"] >= runs
+    assert report["failures"] == []
+    assert report["plans_lost"] == 0
+    assert report["steps_executed_twice"] == 0
+    assert report["max_contact_force_n"] is None  # scripted runner: no contact force to measure
+
+
+def test_kill_agent_loses_and_repeats_nothing(redis_url: str) -> None:
+    report = faults.run_fault("kill_agent", 2, seed=7, redis_url=redis_url)
+    _assert_clean(report, 2)
+    assert report["plans_sent"] == 4
+    safe = report["time_to_safe_state_ms"]
+    assert safe["n"] == 2 and 0 < safe["p50"] <= safe["max"]
+
+
+def test_duplicate_commands_execute_once(redis_url: str) -> None:
+    report = faults.run_fault("duplicate_commands", 2, seed=7, redis_url=redis_url)
+    _assert_clean(report, 2)
+    assert report["duplicates_refused"] >= 2 * (2 * 2 - 1)  # >= 2 copies per run, each re-delivered once more
+    assert report["time_to_safe_state_ms"] is None
+
+
+def test_malformed_entries_are_rejected_and_good_ones_run(redis_url: str) -> None:
+    report = faults.run_fault("malformed_entries", 2, seed=7, redis_url=redis_url)
+    _assert_clean(report, 2)
+    assert report["bad_entries_rejected"] == 2 * len(report["bad_kinds"]) == 10
+    assert report["plans_sent"] == 2 * 7
+
+
+def test_pause_agent_looks_stale_and_resumes_intact(redis_url: str) -> None:
+    report = faults.run_fault("pause_agent", 1, seed=3, redis_url=redis_url)
+    _assert_clean(report, 1)
+    hb = report["heartbeat"]
+    assert hb["runs_seen_stale"] == 1 and hb["max_age_s"] > hb["stale_threshold_s"]
+
+
+@pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs redis-server for a private instance")
+def test_restart_redis_reports_the_cut_plan_interrupted(redis_url: str) -> None:
+    report = faults.run_fault("restart_redis", 1, seed=3, redis_url=redis_url)
+    _assert_clean(report, 1)
+    assert report["time_to_safe_state_ms"]["n"] == 1
+
+
+def test_cli_json_shape(redis_url: str) -> None:
+    result = CliRunner().invoke(cli_app, ["bench", "faults", "--runs", "1", "--faults", "malformed_entries",
+                                          "--seed", "1", "--redis-url", redis_url, "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["runs_per_fault"] == 1 and set(report["faults"]) == {"malformed_entries"}
+    _assert_clean(report["faults"]["malformed_entries"], 1)
+
+
+def test_cli_refuses_an_unknown_fault() -> None:
+    result = CliRunner().invoke(cli_app, ["bench", "faults", "--faults", "kill_agent,nope", "--json"])
+    assert result.exit_code == 2
+
+
+def test_the_counters_see_a_repeat_and_a_loss() -> None:
+    """The bench's own arithmetic: a step started twice is counted, a missing outcome or step is a failure."""
+    log = ["start k:0", "end k:0", "start k:1", "safe_stop 10.5 agent restarted mid-plan", "start k:1", "end k:1"]
+    assert faults.repeated_steps(log) == 1
+    assert faults.first_safe_time(log, 10.0) == 10.5 and faults.first_safe_time(log, 11.0) is None
+    assert faults.check_plan(log, "k", 2, None, "completed") == ["k: no outcome recorded"]
+    assert faults.check_plan(log, "k", 3, {"status": "completed"}, "completed")  # step 2 never ran
+    assert faults.check_plan(log[:3], "k", 3, {"status": "interrupted", "at_step": 1, "completed": [0]},
+                             "interrupted") == []
