@@ -8,17 +8,13 @@ server would read: step events, batched telemetry, JPEG frames, the report on th
 from __future__ import annotations
 
 import base64
-import json
-from collections.abc import Iterator
 
 import cv2
 import numpy as np
-import pytest
 import redis
 
 from robot_agent.reports import RedisReportSink
 from robot_agent.runner import SimRunner
-from robot_agent.settings import AgentSettings
 from shared import ApiGraph, StreamNames
 from shared.streams import FrameEnvelope, ReportEnvelope, TelemetryBatchEnvelope, decode_entry
 from tests.robot_agent.test_daemon_support import (
@@ -30,6 +26,7 @@ from tests.robot_agent.test_daemon_support import (
     send_control,
     wait_for,
 )
+from tests.robot_agent.test_daemon_support import outcome as _outcome
 
 EXAM = [
     {"api": "change_probe", "args": {"probe": "curvilinear"}},
@@ -41,19 +38,6 @@ EXAM = [
 ]
 
 
-@pytest.fixture(scope="module")
-def sim_runner(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRunner]:
-    base = AgentSettings()
-    settings = base.model_copy(update={"exam": base.exam.model_copy(
-        update={"output_dir": tmp_path_factory.mktemp("agent-exams")})})
-    runner = SimRunner(settings)
-    yield runner
-    runner.close()
-
-
-def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
-    raw = r.hget(names.done, f"{key}:outcome")
-    return None if raw is None else json.loads(raw)
 
 
 def _entries(r: redis.Redis, stream: str) -> list:

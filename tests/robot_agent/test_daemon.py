@@ -37,13 +37,10 @@ from tests.robot_agent.test_daemon_support import (
     statuses,
     wait_for,
 )
+from tests.robot_agent.test_daemon_support import outcome as _outcome
 
 pytestmark = pytest.mark.redis
 
-
-def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
-    raw = r.hget(names.done, f"{key}:outcome")
-    return None if raw is None else json.loads(raw)
 
 
 def _pending(r: redis.Redis, names: StreamNames, group: str = "robot-agent") -> int:

@@ -3,7 +3,6 @@ a killed client connection, and a consumer that died holding a command."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket
@@ -30,14 +29,11 @@ from tests.robot_agent.test_daemon_support import (
     statuses,
     wait_for,
 )
+from tests.robot_agent.test_daemon_support import outcome as _outcome
 
 pytestmark = pytest.mark.redis
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
-
-def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
-    raw = r.hget(names.done, f"{key}:outcome")
-    return None if raw is None else json.loads(raw)
 
 
 def _spawn_agent(config_json: str, redis_url: str, log_key: str, stderr_path: Path) -> subprocess.Popen:

@@ -180,3 +180,9 @@ def running_agent(config: DaemonConfig, runner: FakeRunner) -> Iterator[Agent]:
 
 def done_fields(r: redis.Redis, names: StreamNames) -> dict[str, Any]:
     return {k.decode(): json.loads(v) for k, v in r.hgetall(names.done).items()}
+
+
+def outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
+    """The plan outcome the agent recorded for idempotency key ``key`` (None while it runs)."""
+    raw = r.hget(names.done, f"{key}:outcome")
+    return None if raw is None else json.loads(raw)

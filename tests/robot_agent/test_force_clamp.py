@@ -6,9 +6,6 @@ above the safety ceiling. Nothing is stubbed: real Redis, the real daemon, SimRu
 
 from __future__ import annotations
 
-import json
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
 import redis
@@ -16,7 +13,6 @@ import redis
 from robot_agent.control.admittance import AdmittanceConfig
 from robot_agent.control.limits import SafetyLimits
 from robot_agent.runner import SimRunner
-from robot_agent.settings import AgentSettings
 from shared import StreamNames
 from shared.streams import TelemetryBatchEnvelope, decode_entry
 from tests.robot_agent.test_daemon_support import (
@@ -28,6 +24,7 @@ from tests.robot_agent.test_daemon_support import (
     send_control,
     wait_for,
 )
+from tests.robot_agent.test_daemon_support import outcome as _outcome
 
 pytestmark = pytest.mark.redis
 
@@ -41,19 +38,6 @@ SWEEP = [
 HUGE_DELTA_N = 50.0
 
 
-@pytest.fixture(scope="module")
-def sim_runner(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRunner]:
-    base = AgentSettings()
-    settings = base.model_copy(update={"exam": base.exam.model_copy(
-        update={"output_dir": tmp_path_factory.mktemp("clamp-exams")})})
-    runner = SimRunner(settings)
-    yield runner
-    runner.close()
-
-
-def _outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
-    raw = r.hget(names.done, f"{key}:outcome")
-    return None if raw is None else json.loads(raw)
 
 
 def _samples(r: redis.Redis, names: StreamNames, plan_id: str, step: int) -> list:
