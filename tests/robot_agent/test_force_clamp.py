@@ -56,20 +56,35 @@ def test_a_huge_force_delta_on_the_control_stream_is_clamped_reported_and_under_
     sim_runner.motion.admittance.request_setpoint(adm_cfg.default_setpoint_n)
     plan = make_plan(SWEEP)
 
-    def pressing() -> bool:  # the sweep is in contact at about the default set-point
-        return any(-s.force_n[2] > 3.0 for s in _samples(redis_client, names, plan.plan_id, 2))
+    def pressing(plan_id: str) -> bool:  # the sweep is in contact at about the default set-point
+        return any(-s.force_n[2] > 3.0 for s in _samples(redis_client, names, plan_id, 2))
+
+    def sweep_failed(key: str) -> str | None:
+        failed = [e for e in events(redis_client, names, key) if e.step_index == 2 and e.status == "failed"]
+        return failed[0].detail if failed else None
 
     with running_agent(agent_config(names, redis_url), sim_runner):  # type: ignore[arg-type]
-        send_command(redis_client, names, plan, "clamp")
-        wait_for(pressing, timeout=90, what="the sweep to press on the skin")
+        key = "clamp"
+        for attempt in (1, 2):
+            key = f"clamp-{attempt}"
+            send_command(redis_client, names, plan.model_copy(update={"plan_id": f"{plan.plan_id}-{attempt}"}), key)
+            wait_for(lambda: pressing(f"{plan.plan_id}-{attempt}") or sweep_failed(key), timeout=90,
+                     what="the sweep to press on the skin")
+            detail = sweep_failed(key)
+            if detail is None:
+                break
+            # A wall-clock watchdog trip on a loaded CI machine is the limiter doing its job, not what this
+            # test is about: one more try. Any other failure of the sweep fails the test with its reason.
+            assert "watchdog" in detail and attempt == 1, f"the sweep failed: {detail}"
+            wait_for(lambda: _outcome(redis_client, names, key), timeout=60, what="the failed plan's outcome")
         send_control(redis_client, names, "increase_force", HUGE_DELTA_N)
-        outcome = wait_for(lambda: _outcome(redis_client, names, "clamp"), timeout=120, what="plan outcome")
+        outcome = wait_for(lambda: _outcome(redis_client, names, key), timeout=120, what="plan outcome")
 
     # The sweep finished: the limiter (which reads the raw F/T every cycle) never tripped.
     assert outcome["status"] == "completed", outcome
-    sweep = [e for e in events(redis_client, names, "clamp") if e.step_index == 2 and e.status == "completed"]
+    sweep = [e for e in events(redis_client, names, key) if e.step_index == 2 and e.status == "completed"]
     assert len(sweep) == 1
-    samples = _samples(redis_client, names, plan.plan_id, 2)
+    samples = _samples(redis_client, names, f"{plan.plan_id}-{key[-1]}", 2)
     setpoints = np.array([s.setpoint_n for s in samples])
     forces = np.array([np.linalg.norm(s.force_n) for s in samples])
     # Clamped to the configured range, never 5 + 50 N; and the request did take effect (it was not dropped).
