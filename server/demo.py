@@ -101,7 +101,7 @@ def _start_agent(redis_url: str, prefix: str, log: Path) -> subprocess.Popen:
 
 
 def _execute(console: Console, client: httpx.Client, r: redis.Redis, names: StreamNames, response: dict,
-             out: Path) -> bool:
+             out: Path, since_ms: int = 0) -> bool:
     """Run the plan on the robot through the HTTP API (POST /execute by plan id) and follow its events.
 
     The server validates the plan again before it puts it on the robot's command stream (invariant 1),
@@ -143,7 +143,7 @@ def _execute(console: Console, client: httpx.Client, r: redis.Redis, names: Stre
     plan = Plan(plan_id=response["plan_id"], request=response.get("request", ""), graph_id=response["graph_id"],
                 steps=response["steps"], edges=[tuple(e) for e in response["edges"]], planner=response["planner"])
     _show_report(console, r, names, plan, out)
-    _show_audit(console, r, names.prefix, session["session_id"], since_ms=_RUN_STARTED_MS)
+    _show_audit(console, r, names.prefix, session["session_id"], since_ms=since_ms)
     return ok and final["status"] == "completed"
 
 
@@ -196,12 +196,8 @@ def _show_report(console: Console, r: redis.Redis, names: StreamNames, plan: Pla
         console.print(f"force plot ({len(samples)} telemetry samples): {path}")
 
 
-_RUN_STARTED_MS = 0
-
-
 def run_demo(port: int = 0) -> int:
-    global _RUN_STARTED_MS
-    _RUN_STARTED_MS = int(time.time() * 1000)
+    started_ms = int(time.time() * 1000)  # the audit trail shown at the end is this run's
     console = Console()
     settings = get_settings()
     try:
@@ -236,7 +232,7 @@ def run_demo(port: int = 0) -> int:
                 text, plan = scans[0]
                 r = redis.Redis.from_url(settings.redis_url, socket_connect_timeout=2, socket_timeout=10)
                 plan["request"] = text
-                if not _execute(console, client, r, names, plan, out):
+                if not _execute(console, client, r, names, plan, out, since_ms=started_ms):
                     return 1
     except (RuntimeError, httpx.HTTPError, redis.RedisError, ValueError) as exc:
         console.print(f"[red]demo failed: {exc}[/]")
