@@ -4,6 +4,7 @@ set -uo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/bootstrap.sh" || exit 1
 bash "$ROOT/scripts/ensure_redis.sh" || exit 1
+bash "$ROOT/scripts/system_deps.sh" || exit 1
 export HF_HUB_OFFLINE=1 USPILOT_LLM__TORCH_THREADS=1
 cd "$ROOT"
 "$ROOT/.venv/bin/python" -m pytest "$@"
