@@ -46,16 +46,17 @@ _AGENT_START_S = 120.0
 _CONTACT_N = 1.0
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _wait_healthy(client: httpx.Client, proc: subprocess.Popen) -> dict:
-    deadline = time.monotonic() + _STARTUP_S
+def wait_healthy(client: httpx.Client, proc: subprocess.Popen | None, startup_s: float = _STARTUP_S) -> dict:
+    """/health's answer once the server gives one; RuntimeError if ``proc`` exits or ``startup_s`` passes."""
+    deadline = time.monotonic() + startup_s
     while time.monotonic() < deadline:
-        if proc.poll() is not None:
+        if proc is not None and proc.poll() is not None:
             raise RuntimeError(f"the server exited with code {proc.returncode} during start-up")
         try:
             resp = client.get("/health", timeout=2.0)
@@ -64,7 +65,35 @@ def _wait_healthy(client: httpx.Client, proc: subprocess.Popen) -> dict:
         except httpx.TransportError:
             pass
         time.sleep(0.5)
-    raise RuntimeError(f"the server did not answer /health within {_STARTUP_S:.0f} s")
+    raise RuntimeError(f"the server did not answer /health within {startup_s:.0f} s")
+
+
+def start_server(port: int, prefix: str, robot_id: str, token_specs: list[dict], log: Path | None = None,
+                 log_level: str = "WARNING") -> subprocess.Popen:
+    """``uspilot serve`` on loopback as its own process, its streams under ``prefix``, accepting only the
+    given tokens (their hashes), executing on ``robot_id`` by default."""
+    env = {**os.environ, "USPILOT_PORT": str(port), "USPILOT_HOST": "127.0.0.1",
+           "USPILOT_REDIS_PREFIX": prefix, "USPILOT_EXECUTION__DEFAULT_ROBOT_ID": robot_id,
+           "USPILOT_AUTH__TOKENS": json.dumps(token_specs), "USPILOT_LOG_FORMAT": "text",
+           "USPILOT_LOG_LEVEL": log_level}
+    out = log.open("w") if log else None
+    return subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env, stdout=out,
+                            stderr=subprocess.STDOUT if out else None)
+
+
+def stop_processes(*procs: subprocess.Popen | None, wait_s: float = 15.0) -> None:
+    """SIGTERM each process, then SIGKILL whatever has not exited within ``wait_s``."""
+    for p in procs:
+        if p is not None and p.poll() is None:
+            p.terminate()
+    for p in procs:
+        if p is None:
+            continue
+        try:
+            p.wait(timeout=wait_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=wait_s)
 
 
 def _show(console: Console, client: httpx.Client, kind: str, text: str) -> dict | None:
@@ -92,10 +121,10 @@ def _show(console: Console, client: httpx.Client, kind: str, text: str) -> dict 
     return None
 
 
-def _start_agent(redis_url: str, prefix: str, log: Path) -> subprocess.Popen:
+def start_agent(redis_url: str, prefix: str, log: Path, robot_id: str = DEMO_ROBOT) -> subprocess.Popen:
     """The robot PC's daemon on the simulated cell, as its own process (as on the real robot PC)."""
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    args = [sys.executable, "-m", "server.cli", "agent", "--robot-id", DEMO_ROBOT, "--redis-url", redis_url,
+    args = [sys.executable, "-m", "server.cli", "agent", "--robot-id", robot_id, "--redis-url", redis_url,
             "--prefix", prefix]
     return subprocess.Popen(args, env=env, stdout=log.open("w"), stderr=subprocess.STDOUT)
 
@@ -205,24 +234,20 @@ def run_demo(port: int = 0) -> int:
     except RuntimeError as exc:
         console.print(f"[red]{exc}[/]")
         return 1
-    port = port or _free_port()
+    port = port or free_port()
     names = StreamNames.for_robot(DEMO_ROBOT, prefix="uspilot-demo")  # fixed: runs reuse, never pile up keys
     # A token for this run only: the server keeps its hash, the demo's client sends it.
     token, spec = new_token("demo-operator", "operator")
-    env = {**os.environ, "USPILOT_PORT": str(port), "USPILOT_HOST": "127.0.0.1",
-           "USPILOT_REDIS_PREFIX": names.prefix, "USPILOT_EXECUTION__DEFAULT_ROBOT_ID": DEMO_ROBOT,
-           "USPILOT_AUTH__TOKENS": json.dumps([spec.model_dump()]), "USPILOT_LOG_FORMAT": "text",
-           "USPILOT_LOG_LEVEL": "WARNING"}
     console.print(f"starting the server on http://127.0.0.1:{port} (OpenAPI docs at /docs) …")
-    proc = subprocess.Popen([sys.executable, "-m", "server.cli", "serve"], env=env)
+    proc = start_server(port, names.prefix, DEMO_ROBOT, [spec.model_dump()])
     out = Path("demo-out")
     out.mkdir(exist_ok=True)
-    agent = _start_agent(settings.redis_url, names.prefix, out / "agent.log")
+    agent = start_agent(settings.redis_url, names.prefix, out / "agent.log")
     console.print(f"robot agent {DEMO_ROBOT} started on the simulated cell (log: {out / 'agent.log'})")
     try:
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=300.0,
                           headers={"Authorization": f"Bearer {token}"}) as client:
-            health = _wait_healthy(client, proc)
+            health = wait_healthy(client, proc)
             console.print(f"server up: {health}")
             console.print("[dim]Router: the trained hidden-state MLP. Planner: the trained LLMEG. QA: the base "
                           "model (adapters next). Robot: the agent daemon on the MuJoCo cell.[/]")
@@ -238,10 +263,5 @@ def run_demo(port: int = 0) -> int:
         console.print(f"[red]demo failed: {exc}[/]")
         return 1
     finally:
-        for p in (proc, agent):
-            p.terminate()
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(proc, agent)
     return 0
