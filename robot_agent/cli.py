@@ -146,7 +146,7 @@ def bench_faults(
     runs: Annotated[int, typer.Option(min=1, help="Repetitions per fault (random timing).")] = 20,
     faults: Annotated[str | None, typer.Option(help="Comma-separated faults (default: all): kill_agent, "
                                                "duplicate_commands, malformed_entries, pause_agent, "
-                                               "restart_redis.")] = None,
+                                               "restart_redis, slow_consumer, restart_server.")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the random fault timing.")] = 0,
     redis_url: Annotated[str, typer.Option(help="Redis the agent and the bench use (keys under a fresh "
                                                 "prefix, deleted after).")] = "redis://127.0.0.1:6379/0",

@@ -10,7 +10,9 @@ Faults (in :data:`FAULTS`): ``kill_agent`` (SIGKILL mid-plan, restart), ``duplic
 XADDed 2-5 times, then all re-delivered with XGROUP SETID), ``malformed_entries`` (five kinds of bad entry
 among good ones), ``pause_agent`` (SIGSTOP 0.5-3 s, then SIGCONT; the heartbeat age the server would read
 must go stale) and ``restart_redis`` (a private, AOF-durable redis-server is SIGKILLed mid-plan and started
-again on the same port).
+again on the same port), ``slow_consumer`` (readers far behind the telemetry and frames streams;
+robot_agent/daemon/faults_backlog.py) and ``restart_server`` (the HTTP server killed or rolled while a
+plan runs; robot_agent/daemon/faults_server.py).
 
 ``max_contact_force_n`` is null throughout: the scripted runner exerts no force (see :data:`FORCE_NOTE`).
 """
@@ -53,7 +55,8 @@ from shared.streams import (
 )
 from shared.version import SCHEMA_VERSION
 
-FAULTS = ("kill_agent", "duplicate_commands", "malformed_entries", "pause_agent", "restart_redis")
+FAULTS = ("kill_agent", "duplicate_commands", "malformed_entries", "pause_agent", "restart_redis", "slow_consumer",
+          "restart_server")
 FORCE_NOTE = ("max_contact_force_n is null: these faults run the scripted runner (no contact model); "
               "contact force is measured only with the MuJoCo sim runner (uspilot bench control)")
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -72,10 +75,10 @@ OUTCOME_TIMEOUT_S = 20.0
 
 
 # ---------------------------------------------------------------------------------------------- the runner
-def _sample(t: float) -> CycleSample:
+def _sample(t: float, in_contact: bool = False) -> CycleSample:
     z3, z6 = np.zeros(3), np.zeros(6)
     return CycleSample(t=t, q=z6, dq=z6, tcp_pose=np.array([0.4, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0]), tcp_velocity=z3,
-                       wrench_probe=z6, contact_force_n=0.0, setpoint_n=5.0, in_contact=False, phase="scan")
+                       wrench_probe=z6, contact_force_n=0.0, setpoint_n=5.0, in_contact=in_contact, phase="scan")
 
 
 @dataclass
@@ -84,6 +87,11 @@ class ScriptedRunner:
 
     Logs ``start K:i``, ``end K:i``, ``abort K:i <t>`` and ``safe_stop <t> <reason>`` (``t`` = wall time)
     to ``log`` and, with ``log_key``, RPUSHes them to ``log_client`` (the bench reads them from there).
+
+    Off by default, for the faults that need them: ``contact_steps`` (step indices whose samples say
+    "in skin contact", so the server watch is consulted), ``frame_bytes``/``frame_every`` (a frame of that
+    many bytes every that many cycles, to load the frames stream) and ``timing`` (one ``timing K:i
+    <us>,<us>,...`` line per step: each cycle's work, guard plus frame publishing, without the sleep).
     """
 
     cycles: int = CYCLES
@@ -91,6 +99,11 @@ class ScriptedRunner:
     log_client: redis.Redis | None = None
     log_key: str | None = None
     log: list[str] = field(default_factory=list)
+    contact_steps: frozenset[int] = frozenset()
+    timing: bool = False
+    frame_bytes: int = 0
+    frame_every: int = 1
+    _frame: bytes = field(default=b"", repr=False)
 
     def _record(self, line: str) -> None:
         self.log.append(line)
@@ -100,18 +113,38 @@ class ScriptedRunner:
     def run_step(self, ctx: StepContext) -> StepOutcome:
         tag = f"{ctx.idempotency_key}:{ctx.step_index}"
         self._record(f"start {tag}")
-        done, t = 0, 0.0
+        done, t, n = 0, 0.0, 0
+        in_contact = ctx.step_index in self.contact_steps
+        work_us: list[int] = []
         while done < self.cycles:
-            decision = ctx.guard.on_cycle(_sample(t))
+            t0 = time.perf_counter()
+            decision = ctx.guard.on_cycle(_sample(t, in_contact))
+            if self.frame_bytes and n % self.frame_every == 0:
+                self._publish_frame(ctx, tag, n, t)
+            n += 1
+            if self.timing:
+                work_us.append(int((time.perf_counter() - t0) * 1e6))
             t += 0.002
             if decision.verdict is Verdict.ABORT:
-                self._record(f"abort {tag} {time.time():.6f}")
+                self._record(f"abort {tag} {time.time():.6f} {decision.reason}".rstrip())
+                self._record_timing(tag, work_us)
                 return StepOutcome("interrupted", decision.reason)
             done += decision.verdict is Verdict.RUN
             if self.cycle_s:
                 time.sleep(self.cycle_s)
         self._record(f"end {tag}")
+        self._record_timing(tag, work_us)
         return StepOutcome("completed", result={"api": ctx.call.api, "cycles": done})
+
+    def _record_timing(self, tag: str, work_us: list[int]) -> None:
+        if self.timing and work_us:
+            self._record(f"timing {tag} " + ",".join(map(str, work_us)))
+
+    def _publish_frame(self, ctx: StepContext, tag: str, n: int, t: float) -> None:
+        if len(self._frame) != self.frame_bytes:
+            self._frame = os.urandom(self.frame_bytes)
+        ctx.frames.publish_frame(frame_id=f"{tag}:{n}", source="ultrasound", t=t, encoding="jpeg", width=64,
+                                 height=64, data=self._frame)
 
     def safe_stop(self, reason: str) -> None:
         self._record(f"safe_stop {time.time():.6f} {reason}")
@@ -119,10 +152,15 @@ class ScriptedRunner:
 
 def make_fault_runner() -> ScriptedRunner:
     """Factory for ``python -m robot_agent.daemon run --runner robot_agent.daemon.faults:make_fault_runner``."""
-    client = redis.Redis.from_url(os.environ["USPILOT_FAULTS_LOG_URL"], socket_connect_timeout=2, socket_timeout=5)
-    return ScriptedRunner(cycles=int(os.environ.get("USPILOT_FAULTS_CYCLES", CYCLES)),
-                          cycle_s=float(os.environ.get("USPILOT_FAULTS_CYCLE_S", CYCLE_S)),
-                          log_client=client, log_key=os.environ["USPILOT_FAULTS_LOG_KEY"])
+    env = os.environ
+    client = redis.Redis.from_url(env["USPILOT_FAULTS_LOG_URL"], socket_connect_timeout=2, socket_timeout=5)
+    contact = frozenset(int(i) for i in env.get("USPILOT_FAULTS_CONTACT_STEPS", "").split(",") if i.strip())
+    return ScriptedRunner(cycles=int(env.get("USPILOT_FAULTS_CYCLES", CYCLES)),
+                          cycle_s=float(env.get("USPILOT_FAULTS_CYCLE_S", CYCLE_S)),
+                          log_client=client, log_key=env["USPILOT_FAULTS_LOG_KEY"], contact_steps=contact,
+                          timing=env.get("USPILOT_FAULTS_TIMING") == "1",
+                          frame_bytes=int(env.get("USPILOT_FAULTS_FRAME_BYTES", 0)),
+                          frame_every=max(1, int(env.get("USPILOT_FAULTS_FRAME_EVERY", 1))))
 
 
 # ---------------------------------------------------------------------------------------------- plumbing
@@ -188,27 +226,34 @@ class Bench:
     workdir: Path
     heartbeat_period_s: float = 0.1
     proc: subprocess.Popen | None = None
+    #: Runner speed and extra ``USPILOT_FAULTS_*`` variables, and DaemonConfig fields, for one fault.
+    cycles: int = CYCLES
+    cycle_s: float = CYCLE_S
+    runner_env: dict[str, str] = field(default_factory=dict)
+    config_overrides: dict[str, Any] = field(default_factory=dict)
+    runner_spec: str = "robot_agent.daemon.faults:make_fault_runner"
     log: redis.Redis = field(init=False)
     r: redis.Redis = field(init=False)
 
     def __post_init__(self) -> None:
         self.log = redis.Redis.from_url(self.log_url, socket_connect_timeout=2, socket_timeout=10)
         self.r = redis.Redis.from_url(self.agent_url, socket_connect_timeout=1, socket_timeout=10)
-        self.config = DaemonConfig(redis_url=self.agent_url, stream_prefix=self.prefix, robot_id=ROBOT_ID,
-                                   block_ms=50, heartbeat_period_s=self.heartbeat_period_s,
-                                   reconnect_initial_s=0.05, reconnect_max_s=0.4)
+        self.config = DaemonConfig(**{"redis_url": self.agent_url, "stream_prefix": self.prefix, "robot_id": ROBOT_ID,
+                                      "block_ms": 50, "heartbeat_period_s": self.heartbeat_period_s,
+                                      "reconnect_initial_s": 0.05, "reconnect_max_s": 0.4, **self.config_overrides})
         self.names = self.config.names
         self.log_key = f"{self.prefix}:runner-log"
 
     # -- the agent process
     def spawn(self) -> None:
         env = {**os.environ, "USPILOT_FAULTS_LOG_URL": self.log_url, "USPILOT_FAULTS_LOG_KEY": self.log_key,
-               "USPILOT_FAULTS_CYCLES": str(CYCLES), "USPILOT_FAULTS_CYCLE_S": str(CYCLE_S),
+               "USPILOT_FAULTS_CYCLES": str(self.cycles), "USPILOT_FAULTS_CYCLE_S": str(self.cycle_s),
+               **self.runner_env,
                "PYTHONPATH": os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)}
         with (self.workdir / "agent.stderr").open("ab") as err:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "robot_agent.daemon", "run", "--runner",
-                 "robot_agent.daemon.faults:make_fault_runner", "--config-json", self.config.model_dump_json(),
+                 self.runner_spec, "--config-json", self.config.model_dump_json(),
                  "--log-level", "WARNING"],
                 cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
 
@@ -573,11 +618,36 @@ def fault_restart_redis(bench: Bench, rng: random.Random, runs: int, progress: C
     return tally
 
 
+def _slow_consumer(*args: Any, **kw: Any) -> Tally:
+    from robot_agent.daemon.faults_backlog import fault_slow_consumer
+
+    return fault_slow_consumer(*args, **kw)
+
+
+def _restart_server(*args: Any, **kw: Any) -> Tally:
+    from robot_agent.daemon.faults_server import fault_restart_server
+
+    return fault_restart_server(*args, **kw)
+
+
 FAULT_FUNCS: dict[str, Callable[..., Tally]] = {
     "kill_agent": fault_kill_agent, "duplicate_commands": fault_duplicate_commands,
     "malformed_entries": fault_malformed_entries, "pause_agent": fault_pause_agent,
-    "restart_redis": fault_restart_redis,
+    "restart_redis": fault_restart_redis, "slow_consumer": _slow_consumer, "restart_server": _restart_server,
 }
+
+
+def bench_kwargs(name: str) -> dict[str, Any]:
+    """Extra :class:`Bench` fields a fault needs (runner knobs, DaemonConfig fields); none for most."""
+    if name == "slow_consumer":
+        from robot_agent.daemon.faults_backlog import backlog_bench_kwargs
+
+        return backlog_bench_kwargs()
+    if name == "restart_server":
+        from robot_agent.daemon.faults_server import server_bench_kwargs
+
+        return server_bench_kwargs()
+    return {}
 #: Faults where time_to_safe_state_ms is measured (injection -> first abort or safe_stop in the runner).
 SAFE_STATE_MEASURED = frozenset({"kill_agent", "restart_redis"})
 
@@ -599,7 +669,7 @@ def run_fault(name: str, runs: int, *, seed: int = 0, redis_url: str = "redis://
                 return _run(bench, name, rng, runs, progress, redis_ctl=ctl)
             finally:
                 ctl.kill()
-        bench = Bench(log_url=redis_url, agent_url=redis_url, prefix=prefix, workdir=workdir)
+        bench = Bench(log_url=redis_url, agent_url=redis_url, prefix=prefix, workdir=workdir, **bench_kwargs(name))
         return _run(bench, name, rng, runs, progress)
 
 

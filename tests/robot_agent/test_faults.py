@@ -86,3 +86,22 @@ def test_the_counters_see_a_repeat_and_a_loss() -> None:
     assert faults.check_plan(log, "k", 3, {"status": "completed"}, "completed")  # step 2 never ran
     assert faults.check_plan(log[:3], "k", 3, {"status": "interrupted", "at_step": 1, "completed": [0]},
                              "interrupted") == []
+
+
+def test_slow_consumer_backlog_stays_bounded_and_commands_run_once(redis_url: str) -> None:
+    """Readers far behind the telemetry and frames streams: trimming overtakes them, the streams stay
+    within MAXLEN plus one trimming node, and every plan runs each step once."""
+    from robot_agent.daemon.faults_backlog import BACKLOG_CYCLES, BACKLOG_MAXLEN, CONDITIONS
+
+    report = faults.run_fault("slow_consumer", 1, seed=5, redis_url=redis_url)
+    _assert_clean(report, 1)
+    assert report["plans_sent"] == len(CONDITIONS)
+    streams, slack = report["streams"], report["streams"]["trim_slack"]
+    for name, bound in BACKLOG_MAXLEN.items():
+        assert bound <= streams[name]["max_len_seen"] <= bound + slack, streams  # filled, and trimmed
+    viewer = report["lagging_viewer"]
+    assert viewer["entries_trimmed_before_read"] > 0 and viewer["max_lag_entries"] > 0  # it did fall behind
+    assert report["rescanner"]["full_scans"] > 0
+    for cond in CONDITIONS:
+        assert report["control_cycle_work_ms"][cond]["n"] == len(faults.CHAIN) * BACKLOG_CYCLES
+        assert report["heartbeat_gap_ms"][cond]["n"] > 0
