@@ -112,6 +112,9 @@ class ExecutionSettings(BaseModel):
     sse_block_ms: int = Field(default=1000, ge=10)
     #: Telemetry batches forwarded to the browser: one in this many (the agent sends ~10 a second).
     sse_telemetry_every: int = Field(default=2, ge=1)
+    #: Telemetry events also carry the samples of the batches since the last one, thinned to at most one per
+    #: this many seconds of robot time (50 Hz): enough for the console's force plot to move smoothly.
+    sse_sample_spacing_s: float = Field(default=0.02, ge=0)
     #: A robot whose last heartbeat is older than this is offline: plans are refused, not queued blind.
     heartbeat_max_age_s: float = Field(default=10.0, gt=0)
     #: The server beats for each robot it knows this often; an agent in skin contact stops safely when the

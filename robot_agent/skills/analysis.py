@@ -51,7 +51,26 @@ def segment_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     ctx.state.segmentation = {"organ": organ.name, "organ_key": organ.key, "mask": seg.mask, "frame": frame,
                               "frame_id": key.frame_id, "dice": score}
     return {"organ": organ.key, "dice": round(score, 4), "area_mm2": round(seg.area_px * frame.spacing_mm**2, 1),
-            "confidence": round(float(seg.confidence), 3), "frame_id": key.frame_id}
+            "confidence": round(float(seg.confidence), 3), "frame_id": key.frame_id, "contour": outline(seg.mask)}
+
+
+#: The outline a display draws over the frame: at most this many vertices (a few hundred bytes of JSON).
+OUTLINE_MAX_POINTS = 64
+
+
+def outline(mask: np.ndarray) -> list[list[float]]:
+    """The segmented region's outer outline as [x, y] fractions of the image's width and height (0..1),
+    simplified to at most OUTLINE_MAX_POINTS vertices, so a viewer can overlay it at any scale."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return []
+    c = max(contours, key=cv2.contourArea)
+    eps = 0.5
+    while len(c) > OUTLINE_MAX_POINTS:
+        c = cv2.approxPolyDP(c, eps, closed=True)
+        eps *= 1.6
+    h, w = mask.shape[:2]
+    return [[round(float(x) / w, 4), round(float(y) / h, 4)] for x, y in c.reshape(-1, 2)]
 
 
 def freeze_image(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:

@@ -20,8 +20,9 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from server.api import execution, health, understanding
+from server.api import execution, health, media, understanding
 from server.batching import BatcherFullError
+from server.console import mount_console
 from server.execution.link import RobotLink
 from server.execution.outcomes import outcome_auditor
 from server.execution.server_heartbeat import server_heartbeats
@@ -107,4 +108,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(understanding.router)
     app.include_router(execution.router)
+    app.include_router(media.router)
+    mount_console(app)  # the web console at /, last: it never shadows the API, /docs or /metrics
     return app

@@ -213,6 +213,8 @@ class RobotLink:
         cursors = {names.events: "0-0", names.telemetry: "0-0"}
         deadline = time.monotonic() + self.settings.sse_max_s
         batches = 0
+        samples: list[list[float]] = []  # (t, pressing force, set-point) since the last telemetry event
+        last_sample_t = float("-inf")
         while time.monotonic() < deadline:
             replies = await self.redis.xread(cursors, block=self.settings.sse_block_ms, count=200)
             for stream, entries in replies or []:
@@ -224,11 +226,16 @@ class RobotLink:
                         yield "step", json.loads(env.model_dump_json())
                     elif isinstance(env, TelemetryBatchEnvelope) and env.plan_id == session.plan_id:
                         batches += 1
+                        for s in env.samples:
+                            if not 0 <= s.t - last_sample_t < self.settings.sse_sample_spacing_s:
+                                samples.append([s.t, -s.force_n[2], s.setpoint_n])
+                                last_sample_t = s.t
                         if batches % self.settings.sse_telemetry_every == 0:
                             last = env.samples[-1]
                             yield "telemetry", {"step_index": env.step_index, "t": last.t,
                                                 "force_n": -last.force_n[2], "setpoint_n": last.setpoint_n,
-                                                "tcp_position": list(last.tcp_pose[:3])}
+                                                "tcp_position": list(last.tcp_pose[:3]), "samples": samples}
+                            samples = []
             outcome = await self.redis.hget(names.done, f"{session.idempotency_key}:outcome")
             if outcome is not None:
                 yield "end", json.loads(outcome)

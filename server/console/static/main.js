@@ -1,0 +1,279 @@
+// The console's wiring: log-in, status banner, request → route → plan or answer, execution with its
+// event stream, live controls and the report. Every refusal of the API is shown in #error in words.
+
+import { api, ApiError, auth, CONTROL_APIS, sessionEvents } from "./api.js";
+import { ForcePlot } from "./forceplot.js";
+import { drawFrame, LiveFrame } from "./frames.js";
+import { PlanGraph } from "./graph.js";
+import { Mic } from "./mic.js";
+
+const $ = (id) => document.getElementById(id);
+const STATUS_POLL_MS = 2000;
+const FORCE_STEP_N = 0.5;
+const FINAL = new Set(["completed", "failed", "interrupted", "estop", "skipped", "rejected"]);
+
+const state = { robot: null, plan: null, session: null, events: null, lastTcp: null, segFrameId: null,
+  segOutline: null, segOrgan: null };
+let graph, plot, live;
+
+function showError(message) { const e = $("error"); e.textContent = message; e.hidden = false; log(`error: ${message}`); }
+function clearError() { $("error").hidden = true; $("error").textContent = ""; }
+
+function log(text) {
+  const li = document.createElement("li");
+  li.textContent = `${new Date().toLocaleTimeString()}  ${text}`;
+  $("log").prepend(li);
+  while ($("log").children.length > 200) $("log").lastChild.remove();
+}
+
+function pill(id, text, st) { const p = $(id); p.textContent = text; p.dataset.state = st; }
+
+function setSession(status) {
+  const s = $("session-status");
+  s.textContent = status; s.dataset.status = status;
+  const active = state.session && !FINAL.has(status);
+  $("interrupt").disabled = !active || status === "paused";
+  $("continue").disabled = !active || status !== "paused";
+  $("force-up").disabled = !active; $("force-down").disabled = !active;
+}
+
+// ------------------------------------------------------------------ status banner
+async function pollStatus() {
+  try {
+    const h = await api("/health");
+    pill("server-status", `server ok · ${h.model}`, "ok");
+    pill("redis-status", h.redis ? "Redis ok" : "Redis DOWN", h.redis ? "ok" : "bad");
+  } catch (err) {
+    pill("server-status", "server unreachable", "bad");
+    pill("redis-status", "Redis ?", "unknown");
+  }
+  if (!auth.token) return;
+  try {
+    const r = await api(`/robots/${encodeURIComponent(state.robot)}/status`);
+    if (r.estop_latched) pill("robot-status", `${r.robot_id}: E-STOP latched`, "bad");
+    else if (r.online) pill("robot-status", `${r.robot_id} online`, "ok");
+    else pill("robot-status", `${r.robot_id} OFFLINE${r.heartbeat_age_s === null ? "" : ` (last beat ${Math.round(r.heartbeat_age_s)} s ago)`}`, "bad");
+  } catch (err) {
+    if (err instanceof ApiError && err.status === 401) { logout("Your token was refused: log in again."); return; }
+    pill("robot-status", err instanceof ApiError && err.status === 503 ? "robot link down (Redis)" : "robot ?", "bad");
+  }
+}
+
+// ------------------------------------------------------------------ log-in
+async function login(token, robot) {
+  auth.save(token, robot);
+  state.robot = robot;
+  try {
+    await api(`/robots/${encodeURIComponent(robot)}/status`);
+  } catch (err) {
+    if (err instanceof ApiError && (err.status === 401 || err.status === 403)) { logout(err.message); return; }
+    showError(err.message); // logged in; the robot link has a problem the banner keeps showing
+  }
+  $("login").hidden = true; $("app").hidden = false; $("logout").hidden = false;
+  pill("who", `logged in · robot ${robot}`, "ok");
+  pollStatus();
+}
+
+function logout(message) {
+  auth.clear();
+  $("app").hidden = true; $("login").hidden = false; $("logout").hidden = true;
+  pill("who", "", "unknown");
+  if (message) showError(message);
+}
+
+// ------------------------------------------------------------------ request → route → plan / answer
+function showRoute(out) {
+  const conf = Math.max(...Object.values(out.scores || { x: 0 }));
+  $("route").hidden = false;
+  $("route-intent").textContent = out.intent;
+  $("route-confidence").textContent = `confidence ${(100 * conf).toFixed(0)}%`;
+  $("route-confidence").dataset.value = conf.toFixed(3);
+  $("route-method").textContent = `(${out.route_method || out.method})`;
+  $("route-bar").style.width = `${(100 * conf).toFixed(0)}%`;
+}
+
+function showPlan(plan) {
+  state.plan = plan;
+  graph.draw(plan.steps, plan.edges);
+  $("plan-steps").replaceChildren(...plan.steps.map((s) => {
+    const li = document.createElement("li");
+    li.textContent = `${s.api}(${Object.entries(s.args).map(([k, v]) => `${k}=${v}`).join(", ")})`;
+    return li;
+  }));
+  $("plan-verdict").textContent = plan.valid ? `valid on the graph · ${plan.planner}`
+    : `REJECTED: ${plan.violations.map((v) => v.message).join("; ")}`;
+  $("execute").disabled = !plan.valid || !plan.steps.length;
+}
+
+async function submit(text) {
+  clearError();
+  $("answer").hidden = true;
+  $("send").disabled = true;
+  log(`request: ${text}`);
+  try {
+    const out = await api("/plan", { method: "POST", body: { text, robot_id: state.robot } });
+    showRoute(out);
+    if (out.intent === "unsure") {
+      $("answer").hidden = false;
+      $("answer").textContent = "Not sure what you mean: please rephrase.";
+    } else if (out.intent !== "robot") {
+      const ans = await api("/answer", { method: "POST", body: { text } });
+      $("answer").hidden = false; $("answer").textContent = ans.text;
+    } else if (out.valid && out.steps.length === 1 && out.steps[0].api in CONTROL_APIS) {
+      const s = out.steps[0];
+      await control(CONTROL_APIS[s.api], s.args.delta_n);
+    } else {
+      showPlan(out);
+    }
+  } catch (err) {
+    showError(err.message);
+  } finally {
+    $("send").disabled = false;
+  }
+}
+
+// ------------------------------------------------------------------ execution
+async function execute() {
+  clearError();
+  $("execute").disabled = true;
+  try {
+    const session = await api("/execute", { method: "POST", body: { plan_id: state.plan.plan_id, robot_id: state.robot } });
+    follow(session);
+  } catch (err) {
+    showError(err.message);
+    $("execute").disabled = false;
+  }
+}
+
+function follow(session) {
+  if (state.events) state.events.close();
+  state.session = session; state.lastTcp = null; state.segFrameId = null;
+  $("session-id").textContent = session.session_id;
+  $("report-panel").hidden = true;
+  plot.reset();
+  graph.draw(state.plan.steps, state.plan.edges);
+  setSession("queued");
+  log(`session ${session.session_id} on ${session.robot_id}`);
+  live.follow(session.session_id);
+  const es = sessionEvents(session.events_url);
+  state.events = es;
+  es.addEventListener("step", (e) => onStep(JSON.parse(e.data)));
+  es.addEventListener("telemetry", (e) => onTelemetry(JSON.parse(e.data)));
+  es.addEventListener("end", (e) => onEnd(JSON.parse(e.data)));
+  es.addEventListener("timeout", () => { showError("The event stream ended before the robot finished."); es.close(); });
+  es.onerror = () => { if (es.readyState === EventSource.CLOSED && state.events === es) showError("The event stream was refused or closed (token, or server down)."); };
+}
+
+function onStep(ev) {
+  graph.setStatus(ev.step_index, ev.status);
+  const cur = $("session-status").dataset.status;
+  if (ev.status === "started" && cur !== "paused") setSession("running");
+  log(`step ${ev.step_index + 1} ${ev.api}: ${ev.status}${ev.detail ? ` — ${ev.detail}` : ""}`);
+  if (ev.api === "segment_organ" && ev.status === "completed" && ev.result.contour) {
+    state.segFrameId = ev.result.frame_id; state.segOutline = ev.result.contour; state.segOrgan = ev.result.organ;
+    live.setOverlay(ev.result.contour, `${ev.result.organ} · Dice ${ev.result.dice}`, ev.step_index);
+    $("overlay-organ").textContent = `${ev.result.organ} (Dice ${ev.result.dice}, ${ev.result.area_mm2} mm²)`;
+  }
+}
+
+function onTelemetry(ev) {
+  plot.add(ev.samples && ev.samples.length ? ev.samples : [[ev.t, ev.force_n, ev.setpoint_n]]);
+  $("plot-points").textContent = String(plot.points.length);
+  $("force-plot").dataset.points = String(plot.points.length);
+  $("force-now").textContent = `now ${ev.force_n.toFixed(2)} N / set-point ${ev.setpoint_n.toFixed(2)} N`;
+  if (state.lastTcp && ev.t > state.lastTcp.t) {
+    const [a, b] = [state.lastTcp.p, ev.tcp_position];
+    const mm = 1000 * Math.hypot(b[0] - a[0], b[1] - a[1], b[2] - a[2]);
+    const speed = mm / (ev.t - state.lastTcp.t);
+    $("tcp-speed").textContent = speed.toFixed(1);
+    $("tcp-speed").dataset.value = speed.toFixed(3);
+  }
+  state.lastTcp = { t: ev.t, p: ev.tcp_position };
+}
+
+async function onEnd(outcome) {
+  state.events.close(); state.events = null;
+  live.stop();
+  graph.clearRunning();
+  setSession(outcome.status || "completed");
+  log(`session ended: ${outcome.status}${outcome.reason ? ` — ${outcome.reason}` : ""}`);
+  $("execute").disabled = !state.plan || !state.plan.valid;
+  try {
+    showReport(await api(`/sessions/${state.session.session_id}/report`));
+  } catch (err) {
+    if (!(err instanceof ApiError && err.status === 404)) showError(err.message);
+  }
+}
+
+async function showReport(rep) {
+  $("report-panel").hidden = false;
+  $("report-dept").textContent = `to ${rep.department}${rep.organ ? ` · ${rep.organ}` : ""}`;
+  $("report-findings").replaceChildren(...rep.findings.map((f) => { const li = document.createElement("li"); li.textContent = f; return li; }));
+  const rows = Object.entries(rep.measurements || {});
+  if (rep.force) rows.push(["force mean / max / RMSE (N)", `${rep.force.mean_n.toFixed(2)} / ${rep.force.max_n.toFixed(2)} / ${rep.force.rmse_n.toFixed(2)}`]);
+  $("report-measurements").replaceChildren(...rows.map(([k, v]) => {
+    const tr = document.createElement("tr");
+    tr.innerHTML = "<td></td><td></td>"; tr.cells[0].textContent = k;
+    tr.cells[1].textContent = typeof v === "number" ? v.toFixed(2) : v;
+    return tr;
+  }));
+  const figs = [];
+  for (const kf of rep.key_frames || []) {
+    const fig = document.createElement("figure");
+    const canvas = document.createElement("canvas");
+    const cap = document.createElement("figcaption");
+    cap.textContent = `${kf.frame_id} · t ${kf.t.toFixed(1)} s`;
+    fig.append(canvas, cap); figs.push(fig);
+    const img = new Image();
+    img.onload = () => drawFrame(canvas, img, kf.frame_id === state.segFrameId ? state.segOutline : null, state.segOrgan);
+    img.src = kf.url;
+  }
+  $("report-frames").replaceChildren(...figs);
+  $("report-frames").dataset.count = String(figs.length);
+}
+
+async function control(action, deltaN) {
+  clearError();
+  try {
+    const body = { action, reason: "console" };
+    if (deltaN !== undefined && deltaN !== null) body.delta_n = deltaN;
+    await api(`/robots/${encodeURIComponent(state.robot)}/control`, { method: "POST", body });
+    log(`control sent: ${action}${deltaN ? ` ${deltaN} N` : ""}`);
+    if (state.session && !FINAL.has($("session-status").dataset.status)) {
+      if (action === "interrupt") setSession("paused");
+      if (action === "continue") setSession("running");
+    }
+  } catch (err) {
+    showError(err.message);
+  }
+}
+
+// ------------------------------------------------------------------ start-up
+async function start() {
+  graph = new PlanGraph($("plan-graph"));
+  plot = new ForcePlot($("force-plot"), { onFps: (fps) => { $("plot-fps").textContent = fps.toFixed(0); $("plot-fps").dataset.value = fps.toFixed(1); } });
+  live = new LiveFrame($("us-frame"), $("frame-id"));
+  new Mic($("mic"), { onText: (t) => { $("request-text").value = t; submit(t); }, onError: showError });
+  let config = { default_robot_id: "robot-1" };
+  try { config = await api("/console/config.json"); } catch (err) { showError(err.message); }
+  $("robot-id").value = auth.robot || config.default_robot_id;
+  $("login-form").addEventListener("submit", (e) => { e.preventDefault(); clearError(); login($("token").value.trim(), $("robot-id").value.trim()); });
+  $("logout").addEventListener("click", () => logout());
+  $("request-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    const text = $("request-text").value.trim();
+    if (!text) { showError("Invalid request: type what you want first."); return; }
+    submit(text);
+  });
+  $("execute").addEventListener("click", execute);
+  $("interrupt").addEventListener("click", () => control("interrupt"));
+  $("continue").addEventListener("click", () => control("continue"));
+  $("force-up").addEventListener("click", () => control("increase_force", FORCE_STEP_N));
+  $("force-down").addEventListener("click", () => control("decrease_force", FORCE_STEP_N));
+  $("estop").addEventListener("click", () => control("estop"));
+  setInterval(pollStatus, STATUS_POLL_MS);
+  if (auth.token) login(auth.token, $("robot-id").value); else { $("login").hidden = false; pollStatus(); }
+  document.body.dataset.ready = "true";
+}
+
+start();
