@@ -35,7 +35,25 @@ from server.settings import MAX_REQUEST_CHARS, Settings, get_settings
 
 #: Bodies larger than this are refused before parsing: a 4,000-character request fits many times over.
 MAX_BODY_BYTES = 64 * 1024
+#: How long shutdown waits for cancelled background tasks and the Redis pool before going on without them.
+SHUTDOWN_GRACE_S = 5.0
 log = logging.getLogger("uspilot.http")
+
+
+async def stop_tasks(tasks: list[asyncio.Task]) -> None:
+    """Cancel the app's background tasks and wait a bounded time: a task that ignores its cancellation
+    must not keep the process (or a test session) from shutting down."""
+    for task in tasks:
+        task.cancel()
+    if not tasks:
+        return
+    done, pending = await asyncio.wait(tasks, timeout=SHUTDOWN_GRACE_S)
+    for task in done:  # retrieved, so a task that failed earlier is not reported again at exit
+        if not task.cancelled():
+            task.exception()
+    if pending:
+        log.warning("%d background task(s) still running %.0f s after cancellation: %s", len(pending),
+                    SHUTDOWN_GRACE_S, ", ".join(t.get_name() for t in pending))
 
 
 def redis_url_with_credentials(settings: Settings) -> str:
@@ -77,12 +95,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
-            for task in [auditor, beats, *app.state.background]:
-                task.cancel()
-            for task in [auditor, beats, *app.state.background]:
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
-            await app.state.redis.aclose()
+            await stop_tasks([auditor, beats, *app.state.background])
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(app.state.redis.aclose(), SHUTDOWN_GRACE_S)
             await run_in_threadpool(app.state.services.close)
 
     app = FastAPI(title="USPilot", version="0.1.0", lifespan=lifespan,
