@@ -169,6 +169,37 @@ class AuditSettings(BaseModel):
     outcome_poll_s: float = Field(default=2.0, gt=0)
 
 
+class VoiceSettings(BaseModel):
+    """The voice loop (``uspilot voice``): wake phrase, offline speech-to-text, spoken replies."""
+
+    #: What wakes the loop; the last word of each is the wake word the matcher looks for.
+    wake_phrases: list[str] = Field(default_factory=lambda: ["hey doctor", "doctor"], min_length=1)
+    #: The wake word must be among the first this many words of an utterance ("hey doctor scan …").
+    wake_window_words: int = Field(default=3, ge=1, le=10)
+    #: After a bare "Hey Doctor" the next utterance within this long is the request, wake word or not.
+    followup_s: float = Field(default=8.0, gt=0)
+    #: "domain": the trigram model built from the project's requests (server/voice/lm.py); "generic":
+    #: pocketsphinx's own 130k-word English model, the baseline.
+    language_model: Literal["domain", "generic"] = "domain"
+    #: Where the request texts the domain model is built from live (instructions/, questions/, probes/).
+    data_dir: Path = Path("data")
+    #: Gaussian noise (in 16-bit sample units, ~-60 dBFS) added before recognition: synthetic or gated
+    #: audio has stretches of exact digital silence, which the recogniser's noise and energy estimates
+    #: mistake for the start of speech (measured: WER 0.53 → 0.23 on 24 espeak-ng requests).
+    noise_floor: float = Field(default=32.0, ge=0.0)
+    espeak: str = "espeak-ng"
+    #: The voice replies are spoken in (espeak-ng voice name) and its speed in words per minute.
+    tts_voice: str = "en-us"
+    tts_speed: int = Field(default=175, ge=80, le=450)
+    #: The server the loop talks to over HTTP; None runs the pipeline in-process (offline WAV mode).
+    server_url: str | None = None
+    request_timeout_s: float = Field(default=120.0, gt=0)
+    #: Microphone endpointing (pocketsphinx's VAD): seconds of speech/silence that open/close an utterance.
+    vad_window_s: float = Field(default=0.5, gt=0)
+    vad_mode: int = Field(default=2, ge=0, le=3)
+    max_utterance_s: float = Field(default=20.0, gt=0)
+
+
 class Settings(BaseSettings):
     """USPilot inference service settings (env prefix ``USPILOT_``, nested with ``__``)."""
 
@@ -194,6 +225,7 @@ class Settings(BaseSettings):
     auth: AuthSettings = Field(default_factory=AuthSettings)
     batching: BatchingSettings = Field(default_factory=BatchingSettings)
     audit: AuditSettings = Field(default_factory=AuditSettings)
+    voice: VoiceSettings = Field(default_factory=VoiceSettings)
 
 
 @lru_cache(maxsize=1)
