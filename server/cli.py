@@ -39,6 +39,9 @@ app.add_typer(robot_cli.sim_app, name="sim")
 bench_app.command("control")(robot_cli.bench_control)
 bench_app.command("redis")(robot_cli.bench_redis)
 bench_app.command("faults")(robot_cli.bench_faults)
+from server.bench import soak_cli  # light; the soak itself is imported lazily
+
+bench_app.command("soak")(soak_cli.bench_soak)
 from server.loadtest import cli as loadtest_cli  # the load tester (server/loadtest/), light to import
 from server.security import cli as auth_cli  # noqa: E402
 
