@@ -89,7 +89,7 @@ class ScriptedRunner:
     to ``log`` and, with ``log_key``, RPUSHes them to ``log_client`` (the bench reads them from there).
 
     Off by default, for the faults that need them: ``contact_steps`` (step indices whose samples say
-    "in skin contact", so the server watch is consulted), ``frame_bytes``/``frame_every`` (a frame of that
+    "in skin contact", so the server watch is consulted; logged ``contact K:i <t>``), ``frame_bytes``/``frame_every`` (a frame of that
     many bytes every that many cycles, to load the frames stream) and ``timing`` (one ``timing K:i
     <us>,<us>,...`` line per step: each cycle's work, guard plus frame publishing, without the sleep).
     """
@@ -115,6 +115,8 @@ class ScriptedRunner:
         self._record(f"start {tag}")
         done, t, n = 0, 0.0, 0
         in_contact = ctx.step_index in self.contact_steps
+        if in_contact:
+            self._record(f"contact {tag} {time.time():.6f}")
         work_us: list[int] = []
         while done < self.cycles:
             t0 = time.perf_counter()
@@ -649,7 +651,7 @@ def bench_kwargs(name: str) -> dict[str, Any]:
         return server_bench_kwargs()
     return {}
 #: Faults where time_to_safe_state_ms is measured (injection -> first abort or safe_stop in the runner).
-SAFE_STATE_MEASURED = frozenset({"kill_agent", "restart_redis"})
+SAFE_STATE_MEASURED = frozenset({"kill_agent", "restart_redis", "restart_server"})
 
 
 def run_fault(name: str, runs: int, *, seed: int = 0, redis_url: str = "redis://127.0.0.1:6379/0",

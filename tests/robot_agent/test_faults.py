@@ -105,3 +105,21 @@ def test_slow_consumer_backlog_stays_bounded_and_commands_run_once(redis_url: st
     for cond in CONDITIONS:
         assert report["control_cycle_work_ms"][cond]["n"] == len(faults.CHAIN) * BACKLOG_CYCLES
         assert report["heartbeat_gap_ms"][cond]["n"] > 0
+
+
+def test_restart_server_mid_plan_audits_the_outcome_once(redis_url: str) -> None:
+    """The real HTTP server SIGKILLed while its plan runs, a replacement started: the replacement knows the
+    session and its end, audits it once; the probe is lifted if contact outlasted the server's silence."""
+    from robot_agent.daemon.faults_server import CONTACT_STEPS
+
+    report = faults.run_fault("restart_server", 1, seed=3, redis_url=redis_url)
+    _assert_clean(report, 1)
+    assert report["modes"] == {"crash": 1, "rolling": 0}
+    assert report["outcome_audit_entries_per_session"] == {"1": 1}
+    assert report["server_heartbeat_max_gap_ms"]["crash"] > 1000 * report["watchdog"]["server_heartbeat_timeout_s"]
+    assert sum(report["outcomes"].values()) == 1 and set(report["outcomes"]) <= {"completed", "interrupted"}
+    watchdog = report["watchdog"]
+    assert watchdog["contact_steps"] == list(CONTACT_STEPS)
+    if report["outcomes"].get("interrupted"):  # it tripped: within the watch's check interval of being due
+        assert watchdog["runs_tripped"] == 1
+        assert 0 <= watchdog["abort_after_timeout_ms"]["max"] <= 1000 * watchdog["check_interval_s"] + 50
