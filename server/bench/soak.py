@@ -114,6 +114,7 @@ class SoakConfig(BaseModel):
     token: str | None = None  # an operator token of the attached server
     server_pid: int | None = None
     agent_pid: int | None = None  # attach: the agent is already running (its pid, for RSS)
+    #: Start no agent and wait for none (scans are then refused as robot offline: the failure path).
     no_agent: bool = False
     scan_texts: tuple[str, ...] = Field(default=SCAN_TEXTS, min_length=1)
     keep_keys: bool = False
@@ -189,14 +190,14 @@ def bound_of(key: str, bounded: dict[str, int]) -> int | None:
 
 def redis_snapshot(r: redis.Redis, prefix: str) -> dict[str, Any]:
     """XLEN of every stream under ``prefix``, HLEN of its hashes, the key count, the memory of the keys under
-    the prefix (MEMORY USAGE, sampled) and Redis used_memory (the whole server's: others' keys too)."""
+    the prefix (MEMORY USAGE, every element counted) and Redis used_memory (the whole server's: others' keys too)."""
     streams: dict[str, int] = {}
     hashes: dict[str, int] = {}
     keys, prefix_bytes = 0, 0
     for raw in r.scan_iter(match=f"{prefix}:*", count=500):
         key = raw.decode() if isinstance(raw, bytes) else raw
         keys += 1
-        prefix_bytes += int(r.memory_usage(key) or 0)
+        prefix_bytes += int(r.memory_usage(key, samples=0) or 0)  # exact: sampling misjudges streams 3x
         kind = r.type(key)
         kind = kind.decode() if isinstance(kind, bytes) else kind
         if kind == "stream":
@@ -586,6 +587,7 @@ def run_soak(cfg: SoakConfig, progress: Callable[[str], None] = lambda _m: None)
                 progress(f"server and agent up; soaking for {cfg.duration_s:.0f} s")
                 pids = {"server": server.pid if server else cfg.server_pid,
                         "agent": agent.pid if agent else cfg.agent_pid}
+                meta["pids"] = pids
                 meta["slack"] = slack = node_slack(r)
                 state, printed = SoakState(), 0
                 deadline = time.monotonic() + cfg.duration_s
@@ -593,9 +595,9 @@ def run_soak(cfg: SoakConfig, progress: Callable[[str], None] = lambda _m: None)
                                             name="soak-load", daemon=True),
                            threading.Thread(target=sample_loop, args=(r, state, cfg, prefix, pids, deadline),
                                             name="soak-sampler", daemon=True)]
-                if not cfg.no_agent:
-                    threads.append(threading.Thread(target=scan_loop, args=(client, state, cfg, deadline),
-                                                    name="soak-scans", daemon=True))
+                # Without an agent the scans still go out: each is refused (robot offline) and counted.
+                threads.append(threading.Thread(target=scan_loop, args=(client, state, cfg, deadline),
+                                                name="soak-scans", daemon=True))
                 for t in threads:
                     t.start()
                 try:
