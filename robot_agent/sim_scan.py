@@ -34,9 +34,10 @@ class FolderFrameSink:
     seen: int = 0
 
     def publish_frame(self, *, frame_id: str, source: Literal["ultrasound", "camera_rgb", "camera_depth"], t: float,
-                      encoding: Literal["jpeg", "png"], width: int, height: int, data: bytes) -> bool:
+                      encoding: Literal["jpeg", "png"], width: int, height: int, data: bytes,
+                      key: bool = False) -> bool:
         self.seen += 1
-        if source == "ultrasound" and encoding == "jpeg" and (self.seen - 1) % self.every:
+        if not key and source == "ultrasound" and encoding == "jpeg" and (self.seen - 1) % self.every:
             return False
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"{frame_id}.{'jpg' if encoding == 'jpeg' else 'png'}"

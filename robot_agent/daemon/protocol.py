@@ -32,6 +32,7 @@ class FrameSink(Protocol):
         width: int,
         height: int,
         data: bytes,
+        key: bool = False,
     ) -> bool: ...
 
 

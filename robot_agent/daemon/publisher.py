@@ -213,11 +213,13 @@ class FramePublisher:
         width: int,
         height: int,
         data: bytes,
+        key: bool = False,
     ) -> bool:
-        """XADD one frame; False when dropped (too soon after the last one of its source, or link lost)."""
+        """XADD one frame; False when dropped (too soon after the last one of its source, or link lost).
+        A ``key`` frame (one a report names) is never dropped for coming too soon."""
         now = self._clock()
         last = self._last.get(source)
-        if (last is not None and now - last < self._min_interval_s) or self._link.lost:
+        if (not key and last is not None and now - last < self._min_interval_s) or self._link.lost:
             return False
         try:
             env = FrameEnvelope(

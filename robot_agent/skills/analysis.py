@@ -16,7 +16,7 @@ import numpy as np
 from robot_agent.perception.doppler import DopplerConfig, DopplerSimulator
 from robot_agent.perception.segmentation import dice, measure, segment_frame
 from robot_agent.sim import anatomy
-from robot_agent.sim.ultrasound import UltrasoundFrame
+from robot_agent.sim.ultrasound import UltrasoundFrame, encode_jpeg
 from robot_agent.skills.context import SkillContext, SkillError
 from robot_agent.skills.state import KeyFrame
 
@@ -36,6 +36,10 @@ def _keep(ctx: SkillContext, frame: UltrasoundFrame, organ_dice: float | None = 
                    organ_dice=organ_dice, contact_force_n=frame.force_n)
     ctx.state.key_frames.append(key)
     del ctx.state.key_frames[: -ctx.settings.exam.max_key_frames]
+    if ctx.frames is not None:  # streamed under its own id, so a viewer can show the report's key frames
+        h, w = frame.image.shape[:2]
+        ctx.frames.publish_frame(frame_id=key.frame_id, source="ultrasound", t=key.t, encoding="jpeg", width=w,
+                                 height=h, data=encode_jpeg(frame.image, ctx.imaging.jpeg_quality), key=True)
     return key
 
 
@@ -171,6 +175,6 @@ def save_images(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
         if ctx.frames is not None:
             h, w = key.image.shape[:2]
             ctx.frames.publish_frame(frame_id=f"{key.frame_id}-saved", source="ultrasound", t=key.t,
-                                     encoding="png", width=w, height=h, data=png.tobytes())
+                                     encoding="png", width=w, height=h, data=png.tobytes(), key=True)
     ctx.state.saved_frame_ids.extend(saved)
     return {"saved": len(saved), "requested": count, "frame_ids": saved, "folder": str(folder)}

@@ -208,7 +208,11 @@ class RobotLink:
     # ------------------------------------------------------------------ the event stream
     async def follow(self, session: Session) -> AsyncIterator[tuple[str, dict[str, Any]]]:
         """(event name, data) for every step event and some telemetry of the session, past ones first,
-        until the plan's outcome is recorded or ``sse_max_s`` passes."""
+        until the plan's outcome is recorded or ``sse_max_s`` passes.
+
+        The outcome is read *before* each read of the streams: the agent writes a plan's last events and
+        its outcome in one MULTI, so once the outcome is seen, draining the events stream (without
+        blocking) yields every step event before ``end``, never the outcome ahead of the last step."""
         names = self.names(session.robot_id)
         cursors = {names.events: "0-0", names.telemetry: "0-0"}
         deadline = time.monotonic() + self.settings.sse_max_s
@@ -216,7 +220,11 @@ class RobotLink:
         samples: list[list[float]] = []  # (t, pressing force, set-point) since the last telemetry event
         last_sample_t = float("-inf")
         while time.monotonic() < deadline:
-            replies = await self.redis.xread(cursors, block=self.settings.sse_block_ms, count=200)
+            outcome = await self.redis.hget(names.done, f"{session.idempotency_key}:outcome")
+            if outcome is None:
+                replies = await self.redis.xread(cursors, block=self.settings.sse_block_ms, count=200)
+            else:  # only what is left of the events stream; telemetry may go on after the plan
+                replies = await self.redis.xread({names.events: cursors[names.events]}, count=200)
             for stream, entries in replies or []:
                 key = stream.decode() if isinstance(stream, bytes) else stream
                 for entry_id, fields in entries:
@@ -236,8 +244,7 @@ class RobotLink:
                                                 "force_n": -last.force_n[2], "setpoint_n": last.setpoint_n,
                                                 "tcp_position": list(last.tcp_pose[:3]), "samples": samples}
                             samples = []
-            outcome = await self.redis.hget(names.done, f"{session.idempotency_key}:outcome")
-            if outcome is not None:
+            if outcome is not None and not any(entries for _stream, entries in replies or []):
                 yield "end", json.loads(outcome)
                 return
         yield "timeout", {"after_s": self.settings.sse_max_s}

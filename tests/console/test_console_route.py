@@ -24,6 +24,7 @@ from shared.streams import (
     HeartbeatEnvelope,
     ReportEnvelope,
     StreamNames,
+    decode_entry,
     encode_entry,
 )
 from tests.server.conftest import VIEWER_TOKEN, bearer
@@ -149,3 +150,17 @@ def test_the_segmentation_outline_is_a_small_polygon_in_image_fractions() -> Non
     assert pts[:, 0].min() == pytest.approx(70 / 300, abs=0.02) and pts[:, 0].max() == pytest.approx(229 / 300, abs=0.02)
     assert pts[:, 1].min() == pytest.approx(50 / 200, abs=0.02) and pts[:, 1].max() == pytest.approx(149 / 200, abs=0.02)
     assert outline(np.zeros((10, 10), bool)) == []
+
+
+def test_a_key_frame_is_never_dropped_for_coming_too_soon(redis_client, stream_names) -> None:  # type: ignore[no-untyped-def]
+    from robot_agent.daemon.publisher import FramePublisher, LinkState
+
+    now = [100.0]
+    pub = FramePublisher(redis_client, robot_id=stream_names.robot_id, stream=stream_names.frames, maxlen=50,
+                         min_interval_s=0.1, link=LinkState(), clock=lambda: now[0])
+    kw = {"source": "ultrasound", "t": 1.0, "encoding": "jpeg", "width": 32, "height": 24, "data": _jpeg(9)}
+    assert pub.publish_frame(frame_id="live-1", **kw)
+    assert not pub.publish_frame(frame_id="live-2", **kw)  # a live frame 0 s later: over the rate, dropped
+    assert pub.publish_frame(frame_id="key-1", key=True, **kw)  # the report's key frame gets through
+    ids = [decode_entry(f).frame_id for _i, f in redis_client.xrange(stream_names.frames)]
+    assert ids == ["live-1", "key-1"]

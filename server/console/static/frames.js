@@ -46,6 +46,13 @@ export class LiveFrame {
 
   stop() { clearTimeout(this.timer); this.timer = null; this.sessionId = null; }
 
+  /** The session ended: one last look (the segmented key frame comes at the very end), then stop. */
+  async finish() {
+    const id = this.sessionId;
+    this.stop();
+    if (id) { try { await this.poll(id); } catch { /* nothing newer */ } }
+  }
+
   setOverlay(outline, organ, fromStep) { this.overlay = { outline, organ, fromStep }; }
 
   async poll(sessionId) {

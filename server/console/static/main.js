@@ -193,7 +193,7 @@ function onTelemetry(ev) {
 
 async function onEnd(outcome) {
   state.events.close(); state.events = null;
-  live.stop();
+  live.finish();
   graph.clearRunning();
   setSession(outcome.status || "completed");
   log(`session ended: ${outcome.status}${outcome.reason ? ` — ${outcome.reason}` : ""}`);

@@ -1,0 +1,253 @@
+"""The web console in a real browser: Playwright drives Debian's Chromium against the real server (uvicorn
+on a loopback port), the real robot agent on the MuJoCo cell (its own process) and the real Redis.
+
+One scan, as an operator at the bedside would run it: log in with a bearer token, type the command, see
+the route and the plan graph, run it, watch the running step light up and the force plot move, interrupt
+(the probe stops), continue, see it finish and the report with its key frames; then the errors a person
+must be able to read (a bad token, a robot that is offline). Screenshots go to artifacts/console/.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from uuid import uuid4
+
+import pytest
+import redis
+import uvicorn
+
+from server.api.app import create_app
+from server.security.auth import new_token
+from server.settings import Settings
+
+pytestmark = pytest.mark.model
+
+ROOT = Path(__file__).resolve().parents[2]
+ARTIFACTS = Path(os.environ.get("USPILOT_TEST_ARTIFACTS", ROOT / "artifacts")) / "console"
+ROBOT = "console-robot"
+COMMAND = "Scan the patient's thyroid and send the report to endocrinology."
+#: Chromium flags for a headless run in a container: no sandbox (root), no GPU, nothing phoned home.
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+                 "--disable-sync", "--no-first-run", "--disable-dev-shm-usage"]
+START_S = 180.0   # server (model load) and agent (cell build) start-up on a loaded machine
+STEP_S = 120.0    # any one wait of the flow
+#: Below this the probe counts as standing still (the admittance loop holds the contact force, so the
+#: tip breathes by a fraction of a millimetre).
+STILL_MM_S = 2.0
+#: Above this it is sweeping (the sweep moves the probe along the skin at ~10 mm/s).
+MOVING_MM_S = 4.0
+
+
+def chromium_path() -> str:
+    path = os.environ.get("USPILOT_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+    if not Path(path).exists():
+        pytest.fail("Chromium is not installed (the browser tests drive Debian's chromium): run "
+                    "`bash scripts/system_deps.sh` or `apt-get install chromium`, or set USPILOT_CHROMIUM")
+    return path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Stack:
+    url: str
+    token: str
+    prefix: str
+    agent_log: Path
+
+
+@pytest.fixture(scope="module")
+def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """The server on a free loopback port (a thread) and the agent on the sim (a process), own prefix."""
+    prefix = f"uspilot-test-console-{uuid4().hex[:8]}"
+    token, spec = new_token("console-operator", "operator")
+    settings = Settings(redis_url=redis_url, redis_prefix=prefix, llm={"torch_threads": 1}, log_format="text",
+                        log_level="WARNING", auth={"tokens": [spec.model_dump()]},
+                        execution={"default_robot_id": ROBOT}, audit={"outcome_poll_s": 0.5})
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
+                                           lifespan="on"))
+    thread = threading.Thread(target=server.run, name="console-server", daemon=True)
+    thread.start()
+    tmp = tmp_path_factory.mktemp("console")
+    agent_log = tmp / "agent.log"
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "USPILOT_AGENT_EXAM__OUTPUT_DIR":
+           str(tmp / "exams")}
+    agent = subprocess.Popen([sys.executable, "-m", "server.cli", "agent", "--robot-id", ROBOT, "--redis-url",
+                              redis_url, "--prefix", prefix, "--log-level", "WARNING"],
+                             env=env, stdout=agent_log.open("w"), stderr=subprocess.STDOUT, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + START_S
+        while not server.started:
+            assert thread.is_alive(), "the server stopped during start-up"
+            assert time.monotonic() < deadline, f"the server did not start within {START_S:.0f} s"
+            time.sleep(0.2)
+        yield Stack(url=f"http://127.0.0.1:{port}", token=token, prefix=prefix, agent_log=agent_log)
+    finally:
+        agent.terminate()
+        try:
+            agent.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            agent.kill()
+            agent.wait(timeout=10)
+        server.should_exit = True
+        thread.join(timeout=30)
+        r = redis.Redis.from_url(redis_url)
+        keys = list(r.scan_iter(match=f"{prefix}:*", count=500))
+        if keys:
+            r.delete(*keys)
+        r.close()
+
+
+@pytest.fixture(scope="module")
+def page(stack: Stack) -> Iterator:  # type: ignore[type-arg]
+    from playwright.sync_api import sync_playwright
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    console_lines: list[str] = []
+    with sync_playwright() as p, tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
+        context = p.chromium.launch_persistent_context(profile, executable_path=chromium_path(), headless=True,
+                                                       args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 1100})
+        pg = context.new_page()
+        pg.on("console", lambda m: console_lines.append(f"{m.type}: {m.text}"))
+        pg.on("pageerror", lambda e: console_lines.append(f"pageerror: {e}"))
+        # Nothing may be fetched from anywhere but the server itself (no CDN at run time).
+        outside: list[str] = []
+        pg.on("request", lambda req: None if req.url.startswith((stack.url, "data:", "blob:"))
+              else outside.append(req.url))
+        pg.set_default_timeout(STEP_S * 1000)
+        try:
+            yield pg
+        finally:
+            (ARTIFACTS / "browser-console.log").write_text("\n".join(console_lines))
+            context.close()
+        assert not outside, f"the console fetched from outside the server: {outside}"
+        assert not [line for line in console_lines if line.startswith("pageerror")], console_lines
+
+
+def shot(page, name: str) -> None:  # type: ignore[no-untyped-def]
+    page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
+
+
+def wait_js(page, expression: str, what: str, timeout_s: float = STEP_S) -> None:  # type: ignore[no-untyped-def]
+    try:
+        page.wait_for_function(expression, timeout=timeout_s * 1000, polling=200)
+    except Exception as exc:
+        shot(page, f"failed-{what.replace(' ', '-')}")
+        log = page.locator("#log").inner_text()
+        err = page.locator("#error").inner_text()
+        raise AssertionError(f"{what}: not seen within {timeout_s:.0f} s. error box: {err!r}\nevents:\n{log}") from exc
+
+
+def log_in(page, stack: Stack, token: str, robot: str = ROBOT) -> None:  # type: ignore[no-untyped-def]
+    page.goto(stack.url + "/")
+    page.wait_for_selector("body[data-ready='true']")
+    if page.locator("#logout").is_visible():
+        page.click("#logout")
+    page.fill("#token", token)
+    page.fill("#robot-id", robot)
+    page.click("#login-form button[type=submit]")
+
+
+def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]
+    log_in(page, stack, stack.token)
+    page.wait_for_selector("#app:not([hidden])")
+    wait_js(page, "document.getElementById('redis-status').dataset.state === 'ok'", "Redis ok in the banner")
+    wait_js(page, "document.getElementById('robot-status').dataset.state === 'ok'", "the robot online",
+            timeout_s=START_S)
+
+    # Type the command: route with its confidence, then the plan as a graph of API nodes and edges.
+    page.fill("#request-text", COMMAND)
+    page.click("#send")
+    wait_js(page, "document.querySelectorAll('#plan-graph .node').length > 0", "the plan graph")
+    assert page.inner_text("#route-intent") == "robot"
+    assert float(page.get_attribute("#route-confidence", "data-value")) > 0.5
+    apis = page.eval_on_selector_all("#plan-graph .node", "ns => ns.map(n => n.dataset.api)")
+    assert "execute_robot" in apis and "publish_report" in apis, apis
+    edges = page.eval_on_selector_all("#plan-graph .edge", "es => es.length")
+    assert edges >= len(apis) - 1
+    assert "valid on the graph" in page.inner_text("#plan-verdict")
+    shot(page, "1-plan")
+
+    # Run it: the running step is highlighted live and the force plot moves against the set-point.
+    page.click("#execute")
+    wait_js(page, "!!document.querySelector(\"#plan-graph .node.running[data-api='execute_robot']\")",
+            "execute_robot highlighted as the running step")
+    wait_js(page, "Number(document.getElementById('force-plot').dataset.points || 0) > 50 && "
+            "parseFloat(document.getElementById('force-now').textContent.split('now ')[1]) > 2",
+            "the force plot moving with the probe on the skin")
+    wait_js(page, "Number(document.getElementById('us-frame').dataset.frames || 0) >= 3", "live ultrasound frames")
+    wait_js(page, f"parseFloat(document.getElementById('tcp-speed').dataset.value) > {MOVING_MM_S}",
+            "the probe sweeping along the skin")
+    assert page.eval_on_selector_all("#plan-graph .node[data-status='completed']", "ns => ns.length") >= 2
+    fps = float(page.get_attribute("#plot-fps", "data-value") or 0)
+    assert fps >= 20, f"the force plot redraws at {fps:.0f} frames/s"
+    shot(page, "2-scanning")
+
+    # Interrupt: the session pauses and the probe stands still (telemetry keeps coming, the TCP does not move).
+    page.click("#interrupt")
+    wait_js(page, "document.getElementById('session-status').dataset.status === 'paused'", "status paused")
+    points = int(page.get_attribute("#force-plot", "data-points"))
+    wait_js(page, f"Number(document.getElementById('force-plot').dataset.points) > {points + 20} && "
+            f"parseFloat(document.getElementById('tcp-speed').dataset.value) < {STILL_MM_S}",
+            "the probe standing still while interrupted", timeout_s=30)
+    assert page.get_attribute("#plan-graph .node[data-api='execute_robot']", "data-status") == "started"
+    assert page.is_enabled("#continue") and not page.is_enabled("#interrupt")
+    shot(page, "3-interrupted")
+
+    # Continue: it finishes, and the report shows with its key frames (the segmentation outlined).
+    page.click("#continue")
+    wait_js(page, "document.getElementById('session-status').dataset.status !== 'paused'", "status running again")
+    wait_js(page, "['completed','failed','interrupted','estop','rejected'].includes("
+            "document.getElementById('session-status').dataset.status)", "the end of the session", timeout_s=240)
+    assert page.inner_text("#session-status") == "completed", page.locator("#log").inner_text()
+    statuses = page.eval_on_selector_all("#plan-graph .node", "ns => ns.map(n => n.dataset.status)")
+    assert statuses == ["completed"] * len(apis)
+    wait_js(page, "!document.getElementById('report-panel').hidden", "the report")
+    assert "endocrinology" in page.inner_text("#report-dept")
+    assert page.eval_on_selector_all("#report-findings li", "ls => ls.length") >= 1
+    wait_js(page, "Number(document.getElementById('report-frames').dataset.count || 0) >= 1", "report key frames")
+    # The segmented key frame is the last live frame, drawn with the organ's outline over it.
+    wait_js(page, "document.getElementById('us-frame').dataset.overlay === 'true'", "the segmentation outline")
+    assert "Dice" in page.inner_text("#overlay-organ")
+    page.locator("#report-panel").scroll_into_view_if_needed()
+    shot(page, "4-report")
+
+
+def test_errors_a_person_can_read(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]
+    # A token the server does not know: the log-in is refused in words.
+    log_in(page, stack, "not-a-real-token")
+    wait_js(page, "!document.getElementById('error').hidden", "the refusal of a bad token")
+    assert "token is not valid" in page.inner_text("#error")
+    assert page.locator("#login").is_visible()
+    # A robot with no agent: the banner says offline, and running a plan on it says so too.
+    log_in(page, stack, stack.token, robot="ghost-robot")
+    wait_js(page, "document.getElementById('robot-status').textContent.includes('OFFLINE')", "robot offline banner")
+    page.fill("#request-text", COMMAND)
+    page.click("#send")
+    wait_js(page, "!document.getElementById('execute').disabled", "a plan to run")
+    page.click("#execute")
+    wait_js(page, "document.getElementById('error').textContent.startsWith('Robot offline')", "robot offline error")
+    shot(page, "5-robot-offline")
+    # An invalid request the server refuses (the live-control endpoint with a force step over its bound).
+    status = page.evaluate("""async () => { const r = await fetch('/robots/ghost-robot/control', {method: 'POST',
+        headers: {'Content-Type': 'application/json', Authorization: 'Bearer ' + sessionStorage.getItem('uspilot.token')},
+        body: JSON.stringify({action: 'increase_force', delta_n: 50})}); return r.status; }""")
+    assert status == 422
+    info = json.loads(page.evaluate("JSON.stringify({ready: document.body.dataset.ready})"))
+    assert info["ready"] == "true"
