@@ -143,7 +143,8 @@ def bench_redis(
 
 
 def bench_faults(
-    runs: Annotated[int, typer.Option(min=1, help="Repetitions per fault (random timing).")] = 20,
+    runs: Annotated[int | None, typer.Option(min=1, help="Repetitions per fault (random timing); default 20, "
+                                             "5 with --runner sim.")] = None,
     faults: Annotated[str | None, typer.Option(help="Comma-separated faults (default: all): kill_agent, "
                                                "duplicate_commands, malformed_entries, pause_agent, "
                                                "restart_redis, slow_consumer, restart_server.")] = None,
@@ -153,22 +154,33 @@ def bench_faults(
     as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object (progress on stderr).")
                        ] = False,
     out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+    runner: Annotated[str, typer.Option(help="scripted (a deterministic step loop, no contact model) or sim "
+                                        "(the MuJoCo cell: pause_agent, restart_redis, server_heartbeat_loss, "
+                                        "slow_consumer in skin contact, with the contact force).")] = "scripted",
 ) -> None:
-    """Inject faults into a real agent process (SIGKILL, duplicates, malformed entries, SIGSTOP, Redis
-    restart): plans lost, steps run twice, time to the safe state. Exit 1 if anything was lost or repeated."""
+    """Inject faults into a real agent process (SIGKILL, duplicates, malformed entries, SIGSTOP, Redis and
+    server restarts, slow consumers): plans lost, steps run twice, time to the safe state, contact force
+    (--runner sim). Exit 1 if anything was lost or repeated."""
     import redis
     from rich.console import Console
 
-    from robot_agent.daemon.faults import FAULTS
-    from robot_agent.daemon.faults import bench_faults as run
-
+    if runner == "scripted":
+        from robot_agent.daemon.faults import FAULTS as known
+        from robot_agent.daemon.faults import bench_faults as run
+        default_runs = 20
+    elif runner == "sim":
+        from robot_agent.daemon.faults_sim import SIM_DEFAULT_RUNS as default_runs
+        from robot_agent.daemon.faults_sim import SIM_FAULTS as known
+        from robot_agent.daemon.faults_sim import bench_faults_sim as run
+    else:
+        _fail(f"--runner must be scripted or sim, not {runner!r}")
     chosen = [f.strip() for f in faults.split(",") if f.strip()] if faults else None
-    unknown = [f for f in chosen or [] if f not in FAULTS]
+    unknown = [f for f in chosen or [] if f not in known]
     if unknown:
-        _fail(f"unknown fault(s) {', '.join(unknown)}; known: {', '.join(FAULTS)}")
+        _fail(f"unknown fault(s) {', '.join(unknown)} for --runner {runner}; known: {', '.join(known)}")
     console = Console(stderr=True)
     try:
-        report = run(runs, chosen, seed=seed, redis_url=redis_url,
+        report = run(runs or default_runs, chosen, seed=seed, redis_url=redis_url,
                      progress=lambda msg: console.print(f"[dim]faults[/dim] {msg}", highlight=False))
     except (redis.RedisError, RuntimeError) as exc:
         _fail(f"fault benchmark could not run: {exc}", EXIT_UNAVAILABLE)
