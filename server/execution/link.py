@@ -211,8 +211,8 @@ class RobotLink:
         until the plan's outcome is recorded or ``sse_max_s`` passes.
 
         The outcome is read *before* each read of the streams: the agent writes a plan's last events and
-        its outcome in one MULTI, so once the outcome is seen, draining the events stream (without
-        blocking) yields every step event before ``end``, never the outcome ahead of the last step."""
+        its outcome in one MULTI, so once the outcome is seen, draining the streams (without blocking)
+        yields every step event before ``end``, never the outcome ahead of the last step."""
         names = self.names(session.robot_id)
         cursors = {names.events: "0-0", names.telemetry: "0-0"}
         deadline = time.monotonic() + self.settings.sse_max_s
@@ -221,10 +221,9 @@ class RobotLink:
         last_sample_t = float("-inf")
         while time.monotonic() < deadline:
             outcome = await self.redis.hget(names.done, f"{session.idempotency_key}:outcome")
-            if outcome is None:
-                replies = await self.redis.xread(cursors, block=self.settings.sse_block_ms, count=200)
-            else:  # only what is left of the events stream; telemetry may go on after the plan
-                replies = await self.redis.xread({names.events: cursors[names.events]}, count=200)
+            # Once the outcome is known, only what is already on the streams is left: read without blocking.
+            replies = await self.redis.xread(cursors, block=self.settings.sse_block_ms if outcome is None else None,
+                                             count=200)
             for stream, entries in replies or []:
                 key = stream.decode() if isinstance(stream, bytes) else stream
                 for entry_id, fields in entries:
