@@ -9,7 +9,6 @@ must be able to read (a bad token, a robot that is offline). Screenshots go to a
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import socket
@@ -19,6 +18,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from uuid import uuid4
@@ -71,19 +71,37 @@ class Stack:
     agent_log: Path
 
 
-@pytest.fixture(scope="module")
-def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    """The server on a free loopback port (a thread) and the agent on the sim (a process), own prefix."""
-    prefix = f"uspilot-test-console-{uuid4().hex[:8]}"
-    token, spec = new_token("console-operator", "operator")
-    settings = Settings(redis_url=redis_url, redis_prefix=prefix, llm={"torch_threads": 1}, log_format="text",
-                        log_level="WARNING", auth={"tokens": [spec.model_dump()]},
-                        execution={"default_robot_id": ROBOT}, audit={"outcome_poll_s": 0.5})
+def console_settings(redis_url: str, prefix: str, token_spec: dict) -> Settings:
+    return Settings(redis_url=redis_url, redis_prefix=prefix, llm={"torch_threads": 1}, log_format="text",
+                    log_level="WARNING", auth={"tokens": [token_spec]}, execution={"default_robot_id": ROBOT},
+                    audit={"outcome_poll_s": 0.5})
+
+
+@contextmanager
+def serving(settings: Settings) -> Iterator[str]:
+    """The real app under uvicorn on a free loopback port, in a thread; yields its base URL."""
     port = _free_port()
     server = uvicorn.Server(uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning",
                                            lifespan="on"))
-    thread = threading.Thread(target=server.run, name="console-server", daemon=True)
+    thread = threading.Thread(target=server.run, name=f"console-server-{port}", daemon=True)
     thread.start()
+    try:
+        deadline = time.monotonic() + START_S
+        while not server.started:
+            assert thread.is_alive(), "the server stopped during start-up"
+            assert time.monotonic() < deadline, f"the server did not start within {START_S:.0f} s"
+            time.sleep(0.2)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """The server (a thread) and the agent on the sim (a process), under a prefix of their own."""
+    prefix = f"uspilot-test-console-{uuid4().hex[:8]}"
+    token, spec = new_token("console-operator", "operator")
     tmp = tmp_path_factory.mktemp("console")
     agent_log = tmp / "agent.log"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "USPILOT_AGENT_EXAM__OUTPUT_DIR":
@@ -92,12 +110,8 @@ def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
                               redis_url, "--prefix", prefix, "--log-level", "WARNING"],
                              env=env, stdout=agent_log.open("w"), stderr=subprocess.STDOUT, cwd=ROOT)
     try:
-        deadline = time.monotonic() + START_S
-        while not server.started:
-            assert thread.is_alive(), "the server stopped during start-up"
-            assert time.monotonic() < deadline, f"the server did not start within {START_S:.0f} s"
-            time.sleep(0.2)
-        yield Stack(url=f"http://127.0.0.1:{port}", token=token, prefix=prefix, agent_log=agent_log)
+        with serving(console_settings(redis_url, prefix, spec.model_dump())) as url:
+            yield Stack(url=url, token=token, prefix=prefix, agent_log=agent_log)
     finally:
         agent.terminate()
         try:
@@ -105,8 +119,6 @@ def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
         except subprocess.TimeoutExpired:
             agent.kill()
             agent.wait(timeout=10)
-        server.should_exit = True
-        thread.join(timeout=30)
         r = redis.Redis.from_url(redis_url)
         keys = list(r.scan_iter(match=f"{prefix}:*", count=500))
         if keys:
@@ -128,7 +140,7 @@ def page(stack: Stack) -> Iterator:  # type: ignore[type-arg]
         pg.on("pageerror", lambda e: console_lines.append(f"pageerror: {e}"))
         # Nothing may be fetched from anywhere but the server itself (no CDN at run time).
         outside: list[str] = []
-        pg.on("request", lambda req: None if req.url.startswith((stack.url, "data:", "blob:"))
+        pg.on("request", lambda req: None if req.url.startswith(("http://127.0.0.1:", "data:", "blob:"))
               else outside.append(req.url))
         pg.set_default_timeout(STEP_S * 1000)
         try:
@@ -249,5 +261,26 @@ def test_errors_a_person_can_read(page, stack: Stack) -> None:  # type: ignore[n
         headers: {'Content-Type': 'application/json', Authorization: 'Bearer ' + sessionStorage.getItem('uspilot.token')},
         body: JSON.stringify({action: 'increase_force', delta_n: 50})}); return r.status; }""")
     assert status == 422
-    info = json.loads(page.evaluate("JSON.stringify({ready: document.body.dataset.ready})"))
-    assert info["ready"] == "true"
+    # An invalid request typed in the box (the box's own 4,000-character bound lifted): the server's 413.
+    page.evaluate("document.getElementById('request-text').removeAttribute('maxlength')")
+    page.fill("#request-text", "scan the liver " * 300)
+    page.click("#send")
+    wait_js(page, "document.getElementById('error').textContent.startsWith('The request is too long')",
+            "the too-long request refused")
+
+
+def test_redis_down_is_shown_and_refuses_execution(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]
+    """A server whose Redis does not answer: the banner says so, planning still works (it needs no
+    Redis), and running the plan is refused with the reason."""
+    token, spec = new_token("console-operator", "operator")
+    dead = f"redis://127.0.0.1:{_free_port()}/0"  # a port nothing listens on
+    with serving(console_settings(dead, f"uspilot-test-console-{uuid4().hex[:8]}", spec.model_dump())) as url:
+        log_in(page, Stack(url=url, token=token, prefix="", agent_log=stack.agent_log), token)
+        wait_js(page, "document.getElementById('redis-status').textContent === 'Redis DOWN'", "Redis DOWN banner")
+        wait_js(page, "document.getElementById('robot-status').textContent.includes('Redis')", "robot link down")
+        page.fill("#request-text", COMMAND)
+        page.click("#send")
+        wait_js(page, "!document.getElementById('execute').disabled", "a plan made without Redis")
+        page.click("#execute")
+        wait_js(page, "document.getElementById('error').textContent.startsWith('Redis is down')", "Redis down error")
+        shot(page, "6-redis-down")

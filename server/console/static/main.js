@@ -41,7 +41,7 @@ function setSession(status) {
 async function pollStatus() {
   try {
     const h = await api("/health");
-    pill("server-status", `server ok · ${h.model}`, "ok");
+    pill("server-status", `server ${h.status} · ${h.model}`, h.status === "ok" ? "ok" : "warn");
     pill("redis-status", h.redis ? "Redis ok" : "Redis DOWN", h.redis ? "ok" : "bad");
   } catch (err) {
     pill("server-status", "server unreachable", "bad");
