@@ -10,8 +10,8 @@ What it does, in parallel until the time is up:
 * scans: POST /plan with ``execute`` for a scan request, then GET /sessions/{id} until the agent's outcome
   (completed, failed, ...); one at a time, back to back. A session accepted but never finished within
   ``scan_timeout_s`` is a *lost plan*.
-* load: the load generator (server/loadtest/, :func:`run_load`) drives /route with ``concurrency - 1``
-  workers and /plan or /answer (alternating per chunk) with one more, in chunks of ``load_chunk_s``.
+* load: the load generator's client and timed request (server/loadtest/runner.py) in ``concurrency``
+  workers for the whole run: all but one on /route, the last alternating /plan (no execute) and /answer.
 * samples every ``sample_s``: server and agent RSS (from /proc, child processes included), XLEN of every
   stream under the prefix, Redis ``used_memory``, keys under the prefix, scans and load requests so far.
 
@@ -49,7 +49,8 @@ import httpx
 import redis
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.loadtest.runner import Sample, check_loopback, run_load
+from server.loadtest.runner import Sample, _request_numbers, check_loopback, make_client, numbered_body
+from server.loadtest.runner import _one as request_once  # one timed request, as the load tester measures it
 from server.loadtest.stats import summarize
 
 #: Session states after which the agent does nothing more with a plan (SessionState.status).
@@ -101,7 +102,6 @@ class SoakConfig(BaseModel):
     duration_s: float = Field(default=3600.0, gt=0)
     sample_s: float = Field(default=20.0, gt=0)
     concurrency: int = Field(default=4, ge=2, le=64)
-    load_chunk_s: float = Field(default=60.0, gt=0)
     #: Latency is reported per window of this length (default: a sixth of the run, at least one sample).
     window_s: float | None = Field(default=None, gt=0)
     scan_timeout_s: float = Field(default=600.0, gt=0)
@@ -117,6 +117,8 @@ class SoakConfig(BaseModel):
     #: Start no agent and wait for none (scans are then refused as robot offline: the failure path).
     no_agent: bool = False
     scan_texts: tuple[str, ...] = Field(default=SCAN_TEXTS, min_length=1)
+    #: /plan, then /execute of that plan with return_home appended (else: /plan with execute, as planned).
+    home_after_scan: bool = True
     keep_keys: bool = False
     log_dir: Path = Path("soak-out")
     limits: SoakLimits = Field(default_factory=SoakLimits)
@@ -255,15 +257,26 @@ class SoakState:
 def _scan_once(client: httpx.Client, state: SoakState, cfg: SoakConfig, text: str) -> ScanRecord:
     t_s, t0 = state.now(), time.monotonic()
     state.scan_requests += 1
+    where = "/plan"
     try:
-        resp = client.post("/plan", json={"text": text, "execute": True, "robot_id": cfg.robot_id})
+        resp = client.post("/plan", json={"text": text, "execute": not cfg.home_after_scan,
+                                          "robot_id": cfg.robot_id})
+        if resp.status_code == 200 and cfg.home_after_scan:
+            plan = resp.json()
+            if not plan["valid"] or plan["intent"] != "robot":
+                plan["session"] = None
+            else:  # the operator's edit: home at the end; /execute validates the whole plan on the graph again
+                state.scan_requests += 1
+                where = "/execute"
+                resp = client.post("/execute", json={"plan": with_return_home(plan, text), "robot_id": cfg.robot_id})
+                if resp.status_code == 202:
+                    resp = httpx.Response(200, json={**plan, "session": resp.json()})
     except httpx.HTTPError as exc:
-        return ScanRecord(t_s, text, "not_started", f"/plan: {type(exc).__name__}", time.monotonic() - t0)
+        return ScanRecord(t_s, text, "not_started", f"{where}: {type(exc).__name__}", time.monotonic() - t0)
     if resp.status_code != 200:
         detail = resp.json().get("detail", "") if resp.headers.get("content-type", "").startswith(
             "application/json") else resp.text
-        return ScanRecord(t_s, text, "not_started", f"/plan HTTP {resp.status_code}: {str(detail)[:120]}",
-                          time.monotonic() - t0)
+        return ScanRecord(t_s, text, "not_started", f"{where} HTTP {resp.status_code}: {str(detail)[:120]}", time.monotonic() - t0)
     body = resp.json()
     if body.get("session") is None:
         why = "; ".join(v.get("message", "") for v in body.get("violations", [])) or (
@@ -295,6 +308,19 @@ def _scan_once(client: httpx.Client, state: SoakState, cfg: SoakConfig, text: st
                       time.monotonic() - t0, sid)
 
 
+def with_return_home(plan: dict[str, Any], text: str) -> dict[str, Any]:
+    """The /plan response as a Plan for /execute, with ``return_home`` after its last step (unless it has
+    one): on the sim the arm otherwise stays where the scan left it, and after a few scans in a row the
+    next sweep is out of reach from there (docs/soak.md)."""
+    steps = [{"api": s["api"], "args": s["args"]} for s in plan["steps"]]
+    edges = [list(e) for e in plan["edges"]]
+    if steps and steps[-1]["api"] != "return_home":
+        steps.append({"api": "return_home", "args": {}})
+        edges.append([len(steps) - 2, len(steps) - 1])
+    return {"request": text, "graph_id": plan["graph_id"], "intent": "robot", "subtasks": plan["subtasks"],
+            "steps": steps, "edges": edges, "planner": plan["planner"]}
+
+
 def scan_loop(client: httpx.Client, state: SoakState, cfg: SoakConfig, deadline: float) -> None:
     """Scans back to back until ``deadline``; the one in flight then is followed to its end."""
     for text in itertools.cycle(cfg.scan_texts):
@@ -306,24 +332,30 @@ def scan_loop(client: httpx.Client, state: SoakState, cfg: SoakConfig, deadline:
 
 
 def load_loop(base_url: str, token: str, state: SoakState, cfg: SoakConfig, deadline: float) -> None:
-    """The load generator in chunks: /route with concurrency-1 workers, and /plan or /answer with one."""
+    """The load generator's client and request (server/loadtest/runner.py) in workers that run until the
+    deadline: ``concurrency - 1`` on /route, one alternating /plan and /answer. Each worker finishes the
+    request it has in flight (a cut-off would drop the slowest requests and flatter the percentiles)."""
+    route = LoadChunk(0.0, "route", [])
+    side = {"/plan": LoadChunk(0.0, "plan", []), "/answer": LoadChunk(0.0, "answer", [])}
+    state.chunks.extend([route, *side.values()])
+    t_zero = time.perf_counter() - state.now()  # samples' start_s/end_s: seconds since the soak began
+
+    async def worker(client: httpx.AsyncClient, picks: Iterator[tuple[str, dict[str, Any], LoadChunk]]) -> None:
+        for path, body, chunk in picks:
+            if state.stop.is_set() or time.monotonic() >= deadline:
+                return
+            sent = numbered_body(body, next(_request_numbers))
+            chunk.samples.append(await request_once(client, "POST", base_url.rstrip("/") + path, sent, t_zero))
 
     async def main() -> None:
-        for n in itertools.count():
-            left = deadline - time.monotonic()
-            if state.stop.is_set() or left <= 1.0:
-                return
-            chunk_s = min(cfg.load_chunk_s, left)
-            side = ("/plan", {"text": PLAN_TEXT}) if n % 2 == 0 else ("/answer", {"text": ANSWER_TEXT})
-            t0 = state.now()
-            common = {"base_url": base_url, "requests": 1_000_000, "timeout_s": cfg.request_timeout_s,
-                      "max_seconds": chunk_s, "token": token, "check_reachable": False}
-            route, other = await asyncio.gather(
-                run_load(path="/route", body={"text": ROUTE_TEXTS[n % len(ROUTE_TEXTS)]},
-                         concurrency=cfg.concurrency - 1, **common),
-                run_load(path=side[0], body=side[1], concurrency=1, **common))
-            state.chunks.append(LoadChunk(t0, "route", route.samples))
-            state.chunks.append(LoadChunk(t0, side[0].lstrip("/"), other.samples))
+        async with make_client(cfg.concurrency, cfg.request_timeout_s, token) as client:
+            n = len(ROUTE_TEXTS)
+            routes = [worker(client, (("/route", {"text": t}, route)
+                                      for t in itertools.cycle(ROUTE_TEXTS[i % n:] + ROUTE_TEXTS[:i % n])))
+                      for i in range(cfg.concurrency - 1)]
+            other = worker(client, itertools.cycle([("/plan", {"text": PLAN_TEXT}, side["/plan"]),
+                                                    ("/answer", {"text": ANSWER_TEXT}, side["/answer"])]))
+            await asyncio.gather(*routes, other)
 
     asyncio.run(main())
 

@@ -28,12 +28,14 @@ def bench_soak(
     sample_s: Annotated[float, typer.Option(help="Seconds between samples (RSS, XLEN, used_memory).")] = 20.0,
     concurrency: Annotated[int, typer.Option(help="Load-generator clients (/route gets all but one; /plan or "
                                                   "/answer the last).")] = 4,
-    load_chunk_s: Annotated[float, typer.Option(help="Length of one load-generator run.")] = 60.0,
     window_s: Annotated[float | None, typer.Option(help="Latency window (default: a sixth of the run).")] = None,
     scan_timeout_s: Annotated[float, typer.Option(help="A scan accepted but not finished in this long is a "
                                                        "lost plan.")] = 600.0,
     scan_text: Annotated[list[str] | None, typer.Option(help="A scan request to submit (repeat the option to "
                                                           "cycle several; default: the thyroid scan).")] = None,
+    home_after_scan: Annotated[bool, typer.Option(help="/plan, then /execute the plan with return_home appended "
+                                                       "(--no-home-after-scan: /plan with execute, as planned; "
+                                                       "on the sim later scans then fail out of reach).")] = True,
     redis_url: Annotated[str, typer.Option(help="Redis (started on loopback if none answers).")
                          ] = "redis://127.0.0.1:6379/0",
     prefix: Annotated[str | None, typer.Option(help="Redis prefix (default: a fresh uspilot-soak-<hex>, whose "
@@ -65,10 +67,10 @@ def bench_soak(
 
     duration = seconds if seconds is not None else minutes * 60.0
     try:
-        cfg = SoakConfig(duration_s=duration, sample_s=sample_s, concurrency=concurrency, load_chunk_s=load_chunk_s,
+        cfg = SoakConfig(duration_s=duration, sample_s=sample_s, concurrency=concurrency,
                          window_s=window_s, scan_timeout_s=scan_timeout_s, redis_url=redis_url, prefix=prefix,
                          base_url=base_url, token=token, server_pid=server_pid, agent_pid=agent_pid,
-                         keep_keys=keep_keys, log_dir=log_dir,
+                         keep_keys=keep_keys, log_dir=log_dir, home_after_scan=home_after_scan,
                          **({"scan_texts": tuple(scan_text)} if scan_text else {}),
                          limits=SoakLimits(rss_slope_mb_per_h=rss_slope_mb_per_h,
                                            redis_slope_mb_per_h=redis_slope_mb_per_h, min_judged_s=min_judged_s))
