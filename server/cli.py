@@ -43,9 +43,13 @@ from server.bench import soak_cli  # light; the soak itself is imported lazily
 
 bench_app.command("soak")(soak_cli.bench_soak)
 from server.loadtest import cli as loadtest_cli  # the load tester (server/loadtest/), light to import
-from server.security import cli as auth_cli  # noqa: E402
+from server.security import cli as auth_cli
 
 app.command("loadtest")(loadtest_cli.loadtest)
+from server.voice import cli as voice_cli
+
+app.command("voice")(voice_cli.voice)
+bench_app.command("voice")(voice_cli.bench_voice)
 app.add_typer(auth_cli.auth_app, name="auth")
 
 EXIT_BAD_INPUT = 2

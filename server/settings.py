@@ -176,6 +176,11 @@ class VoiceSettings(BaseModel):
     wake_phrases: list[str] = Field(default_factory=lambda: ["hey doctor", "doctor"], min_length=1)
     #: The wake word must be among the first this many words of an utterance ("hey doctor scan …").
     wake_window_words: int = Field(default=3, ge=1, le=10)
+    #: The wake word's acoustic check (server/voice/wake.py): its mean log-likelihood per 10 ms frame minus
+    #: the median of the utterance's other words must reach ``wake_min_relative``; a lone "doctor" must
+    #: reach ``wake_min_alone``. None turns a check off (the transcript alone decides).
+    wake_min_relative: float | None = Field(default=-2.4, le=0.0)
+    wake_min_alone: float | None = Field(default=-5.5, le=0.0)
     #: After a bare "Hey Doctor" the next utterance within this long is the request, wake word or not.
     followup_s: float = Field(default=8.0, gt=0)
     #: "domain": the trigram model built from the project's requests (server/voice/lm.py); "generic":
