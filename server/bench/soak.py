@@ -276,7 +276,8 @@ def _scan_once(client: httpx.Client, state: SoakState, cfg: SoakConfig, text: st
     if resp.status_code != 200:
         detail = resp.json().get("detail", "") if resp.headers.get("content-type", "").startswith(
             "application/json") else resp.text
-        return ScanRecord(t_s, text, "not_started", f"{where} HTTP {resp.status_code}: {str(detail)[:120]}", time.monotonic() - t0)
+        return ScanRecord(t_s, text, "not_started", f"{where} HTTP {resp.status_code}: {str(detail)[:120]}",
+                          time.monotonic() - t0)
     body = resp.json()
     if body.get("session") is None:
         why = "; ".join(v.get("message", "") for v in body.get("violations", [])) or (
@@ -301,7 +302,7 @@ def _scan_once(client: httpx.Client, state: SoakState, cfg: SoakConfig, text: st
             reason = ""
             if last != "completed":
                 bad = [f"{s['api']}: {s['status']} {s['detail']}".strip() for s in st["steps"]
-                       if s["status"] not in ("completed", "pending", "")]
+                       if s["status"] in ("failed", "interrupted", "rejected")]
                 reason = (bad[0] if bad else json.dumps(st.get("outcome"))[:160])
             return ScanRecord(t_s, text, last, reason, time.monotonic() - t0, sid)
     return ScanRecord(t_s, text, "lost", f"no outcome within {cfg.scan_timeout_s:.0f} s (last: {last})",
