@@ -190,7 +190,7 @@ class VoiceSettings(BaseModel):
     data_dir: Path = Path("data")
     #: Gaussian noise (in 16-bit sample units, ~-60 dBFS) added before recognition: synthetic or gated
     #: audio has stretches of exact digital silence, which the recogniser's noise and energy estimates
-    #: mistake for the start of speech (measured: WER 0.53 → 0.23 on 24 espeak-ng requests).
+    #: mistake for the start of speech (measured: WER 0.53 → 0.28 on 16 espeak-ng requests).
     noise_floor: float = Field(default=32.0, ge=0.0)
     espeak: str = "espeak-ng"
     #: The voice replies are spoken in (espeak-ng voice name) and its speed in words per minute.
