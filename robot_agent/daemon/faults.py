@@ -453,7 +453,23 @@ def _count_duplicates(bench: Bench, key: str) -> int:
 
 
 def _wait_acked(bench: Bench) -> None:
-    wait_until(lambda: not bench.r.xpending(bench.names.commands, bench.config.group)["pending"], OUTCOME_TIMEOUT_S)
+    """Until the agent has been delivered every entry of the command stream and acknowledged them all.
+
+    Nothing pending alone is not enough: entries the agent has not read yet are not pending either, and
+    on a loaded machine the bench would look (or re-deliver with XGROUP SETID) too early."""
+    def settled() -> bool:
+        newest = bench.r.xrevrange(bench.names.commands, count=1)
+        for group in bench.r.xinfo_groups(bench.names.commands):
+            if _text(group["name"]) == bench.config.group:
+                caught_up = not newest or _text(group["last-delivered-id"]) == _text(newest[0][0])
+                return caught_up and not group["pending"]
+        return False
+
+    wait_until(settled, OUTCOME_TIMEOUT_S)
+
+
+def _text(raw: bytes | str) -> str:
+    return raw.decode() if isinstance(raw, bytes) else raw
 
 
 def bad_entries(run: int) -> dict[str, dict[str, str]]:

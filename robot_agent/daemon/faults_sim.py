@@ -274,6 +274,7 @@ class SimTally(Tally):
         self.forces: list[float] = []
         self.outcomes: Counter[str] = Counter()
         self.detect_delay_ms: list[float] = []
+        self.off_skin_detections = 0  # detected as expected, but the probe was not on the skin then
 
 
 def _await_outcome(bench: Bench, key: str) -> dict | None:
@@ -287,12 +288,15 @@ def _judge(bench: Bench, tally: SimTally, run: int, key: str, outcome: dict | No
     failures += check_plan(log, key, len(SWEEP), outcome, expect)
     tally.outcomes[(outcome or {}).get("status", "lost")] += 1
     dets = detections(log, key)
-    det = next((d for d in dets if d["in_contact"]), None)
+    det = next((d for d in dets if d["in_contact"]), None)  # the safe-state figures are taken in contact
     if reason is not None:
-        if det is None:
-            failures.append(f"{key}: no detection in contact (detections: {[d['reason'] for d in dets]})")
-        elif reason not in det["reason"]:
-            failures.append(f"{key}: detected {det['reason']!r}, expected {reason!r}")
+        seen = det or (dets[0] if dets else None)  # a fault that landed off the skin is still detected
+        if seen is None:
+            failures.append(f"{key}: nothing detected")
+        elif reason not in seen["reason"]:
+            failures.append(f"{key}: detected {seen['reason']!r}, expected {reason!r}")
+        elif det is None:
+            tally.off_skin_detections += 1
     elif dets:
         failures.append(f"{key}: unexpected detection {dets[0]['reason']!r}")
     force = max_force(log, key)
@@ -473,6 +477,7 @@ def sim_report(tally: SimTally, log: list[str], ceiling_n: float) -> dict[str, A
         "outcomes": dict(tally.outcomes),
         "safe_state": {
             "detections_in_contact": len(tally.dets),
+            "detections_off_skin": tally.off_skin_detections,
             "reasons": dict(Counter(re.split(r"[:(]| for \d", d["reason"])[0].strip() for d in tally.dets)),
             "stop_cycles_max": max(stop) if stop else None,
             "off_skin_cycles": _summary([float(d["off_skin_cycles"]) for d in tally.dets
