@@ -23,6 +23,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import re
 from collections import Counter, defaultdict
 from dataclasses import dataclass
@@ -56,6 +57,22 @@ class DomainModel:
     vocabulary: int
     sentences: int
     missing_words: tuple[str, ...] = ()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write beside, then rename: two processes building the same model never read half a file."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def resolve_data_dir(data_dir: Path) -> Path:
+    """``data_dir`` as given, or, when relative and absent here, under the project root (the checkout this
+    package lives in), so ``uspilot voice`` works from any folder of a checkout."""
+    if data_dir.is_absolute() or data_dir.exists():
+        return data_dir
+    beside = Path(__file__).resolve().parents[2] / data_dir
+    return beside if beside.exists() else data_dir
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -184,6 +201,7 @@ def spoken_forms(sentences: list[str]) -> dict[str, str]:
 def build_domain_model(data_dir: Path, graph: ApiGraph, wake_phrases: list[str], cache_dir: Path,
                        espeak: str = "espeak-ng") -> DomainModel:
     """The cached domain model for these inputs, built (a few seconds) the first time."""
+    data_dir = resolve_data_dir(data_dir)
     surface = domain_sentences(data_dir, graph)
     if not surface:
         raise FileNotFoundError(f"no request texts under {data_dir} (data/instructions/instruction_set.jsonl)")
@@ -201,8 +219,8 @@ def build_domain_model(data_dir: Path, graph: ApiGraph, wake_phrases: list[str],
         dropped = set(missing)
         sentences = [s for s in sentences if not dropped.intersection(s)]
     folder.mkdir(parents=True, exist_ok=True)
-    dict_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    lm_path.write_text(arpa_text(sentences), encoding="utf-8")
+    _write_atomic(dict_path, "\n".join(lines) + "\n")
+    _write_atomic(lm_path, arpa_text(sentences))
     meta = {"vocabulary": len(words) - len(missing), "sentences": len(sentences), "missing": missing}
-    meta_path.write_text(json.dumps(meta))  # written last: its presence means the folder is complete
+    _write_atomic(meta_path, json.dumps(meta))  # written last: its presence means the folder is complete
     return DomainModel(lm_path, dict_path, meta["vocabulary"], meta["sentences"], tuple(missing))

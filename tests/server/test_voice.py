@@ -22,6 +22,7 @@ from server.qa.base_answer import BaseModelQA
 from server.services import Services
 from server.settings import Settings
 from server.voice.audio import SAMPLE_RATE, AudioInputError, read_wav, write_wav
+from server.voice.lexicon import ipa_to_arpabet
 from server.voice.lm import arpa_text
 from server.voice.loop import PROMPT_AWAKE, InProcess, OverHttp, ServiceError, VoiceLoop
 from server.voice.stt import Transcriber, build_transcriber
@@ -56,6 +57,13 @@ def test_normal_form_spells_numbers_and_splits_words() -> None:
     assert word_error_rate(["scan the liver"], [""]) == 1.0
     assert written_form("what is a thyroid nodule") == "What is a thyroid nodule?"
     assert written_form("i've had pain scan my liver") == "I've had pain scan my liver."
+
+
+def test_espeak_ipa_becomes_arpabet() -> None:
+    """The clinic's words CMUdict lacks get their phones from espeak-ng's IPA (here as it writes them)."""
+    assert ipa_to_arpabet("hˌɛpɐtˈɑːlədʒi") == ["HH", "EH", "P", "AH", "T", "AA", "L", "AH", "JH", "IY"]  # hepatology
+    assert ipa_to_arpabet("kˈɜːvɪlˌɪnɪɹ") == ["K", "ER", "V", "IH", "L", "IH", "N", "IH", "R"]  # curvilinear
+    assert ipa_to_arpabet("dʒˌiːpˈiː") == ["JH", "IY", "P", "IY"]  # GP
 
 
 def test_language_model_is_normalised_per_history() -> None:
