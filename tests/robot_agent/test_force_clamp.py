@@ -6,6 +6,8 @@ above the safety ceiling. Nothing is stubbed: real Redis, the real daemon, SimRu
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 import redis
@@ -13,6 +15,7 @@ import redis
 from robot_agent.control.admittance import AdmittanceConfig
 from robot_agent.control.limits import SafetyLimits
 from robot_agent.runner import SimRunner
+from robot_agent.settings import AgentSettings
 from shared import StreamNames
 from shared.streams import TelemetryBatchEnvelope, decode_entry
 from tests.robot_agent.test_daemon_support import (
@@ -36,8 +39,19 @@ SWEEP = [
 #: What the API's schema would allow per request is 5 N; this is ten times that, as an injected prompt
 #: or a hostile client writing to Redis directly might send.
 HUGE_DELTA_N = 50.0
+#: This test is about the clamp, not the watchdog (tests/robot_agent/test_limits.py has its own tests):
+#: the sim's physics only advances with the control cycles, so a wall-clock stall of a loaded CI machine
+#: moves nothing, and a watchdog generous enough for it keeps the sweep from being cut short.
+LIMITS = SafetyLimits(watchdog_timeout_ms=10_000.0)
 
 
+@pytest.fixture(scope="module")
+def sim_runner(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRunner]:
+    base = AgentSettings()
+    runner = SimRunner(base.model_copy(update={"limits": LIMITS, "exam": base.exam.model_copy(
+        update={"output_dir": tmp_path_factory.mktemp("exams")})}))
+    yield runner
+    runner.close()
 
 
 def _samples(r: redis.Redis, names: StreamNames, plan_id: str, step: int) -> list:
@@ -65,18 +79,10 @@ def test_a_huge_force_delta_on_the_control_stream_is_clamped_reported_and_under_
 
     with running_agent(agent_config(names, redis_url), sim_runner):  # type: ignore[arg-type]
         key = "clamp"
-        for attempt in (1, 2):
-            key = f"clamp-{attempt}"
-            send_command(redis_client, names, plan.model_copy(update={"plan_id": f"{plan.plan_id}-{attempt}"}), key)
-            wait_for(lambda: pressing(f"{plan.plan_id}-{attempt}") or sweep_failed(key), timeout=90,
-                     what="the sweep to press on the skin")
-            detail = sweep_failed(key)
-            if detail is None:
-                break
-            # A wall-clock watchdog trip on a loaded CI machine is the limiter doing its job, not what this
-            # test is about: one more try. Any other failure of the sweep fails the test with its reason.
-            assert "watchdog" in detail and attempt == 1, f"the sweep failed: {detail}"
-            wait_for(lambda: _outcome(redis_client, names, key), timeout=60, what="the failed plan's outcome")
+        send_command(redis_client, names, plan, key)
+        wait_for(lambda: pressing(plan.plan_id) or sweep_failed(key), timeout=120,
+                 what="the sweep to press on the skin")
+        assert sweep_failed(key) is None, f"the sweep failed: {sweep_failed(key)}"
         send_control(redis_client, names, "increase_force", HUGE_DELTA_N)
         outcome = wait_for(lambda: _outcome(redis_client, names, key), timeout=120, what="plan outcome")
 
@@ -84,7 +90,7 @@ def test_a_huge_force_delta_on_the_control_stream_is_clamped_reported_and_under_
     assert outcome["status"] == "completed", outcome
     sweep = [e for e in events(redis_client, names, key) if e.step_index == 2 and e.status == "completed"]
     assert len(sweep) == 1
-    samples = _samples(redis_client, names, f"{plan.plan_id}-{key[-1]}", 2)
+    samples = _samples(redis_client, names, plan.plan_id, 2)
     setpoints = np.array([s.setpoint_n for s in samples])
     forces = np.array([np.linalg.norm(s.force_n) for s in samples])
     # Clamped to the configured range, never 5 + 50 N; and the request did take effect (it was not dropped).
@@ -99,7 +105,7 @@ def test_a_huge_force_delta_on_the_control_stream_is_clamped_reported_and_under_
     assert clamps[0]["requested_n"] == pytest.approx(adm_cfg.default_setpoint_n + HUGE_DELTA_N, abs=1e-6)
     assert clamps[0]["applied_n"] == pytest.approx(adm_cfg.setpoint_max_n)
     # No request changed a limit: the frozen configuration is what the agent started with.
-    assert sim_runner.settings.limits == SafetyLimits() and sim_runner.motion.limiter.limits == SafetyLimits()
+    assert sim_runner.settings.limits == LIMITS and sim_runner.motion.limiter.limits == LIMITS
     assert sim_runner.settings.admittance == AdmittanceConfig()
     assert sim_runner.motion.admittance.config == AdmittanceConfig()
     sim_runner.motion.admittance.request_setpoint(adm_cfg.default_setpoint_n)

@@ -63,3 +63,27 @@ def test_bad_input_is_a_4xx_with_a_reason(client: TestClient, path: str) -> None
 def test_openapi_documents_the_endpoints(client: TestClient) -> None:
     paths = client.get("/openapi.json").json()["paths"]
     assert {"/route", "/plan", "/answer", "/health"} <= set(paths)
+
+
+def test_shutdown_is_bounded_when_a_background_task_ignores_cancellation(
+    settings, caplog: pytest.LogCaptureFixture,  # type: ignore[no-untyped-def]
+) -> None:
+    """A background task that swallows its cancellation must not hold the lifespan's shutdown (and so
+    the process, or a test session) forever: shutdown goes on after the grace and says which task."""
+    import asyncio
+    import logging
+
+    from server.api.app import SHUTDOWN_GRACE_S, create_app
+
+    async def stubborn() -> None:  # swallows the lifespan's cancellation, then ends on its own
+        try:
+            await asyncio.sleep(3600)
+        except asyncio.CancelledError:
+            await asyncio.sleep(SHUTDOWN_GRACE_S + 3)
+
+    app = create_app(settings)
+    with TestClient(app) as test_client:
+        test_client.portal.call(lambda: app.state.background.add(asyncio.create_task(stubborn(), name="stubborn")))
+        caplog.set_level(logging.WARNING, logger="uspilot.http")
+    warned = [r.getMessage() for r in caplog.records if "still running" in r.getMessage()]
+    assert warned and "stubborn" in warned[0]
