@@ -193,6 +193,9 @@ class VoiceSettings(BaseModel):
     #: mistake for the start of speech (measured: WER 0.53 → 0.28 on 16 espeak-ng requests).
     noise_floor: float = Field(default=32.0, ge=0.0)
     espeak: str = "espeak-ng"
+    #: Largest recording ``POST /voice/transcribe`` takes (the console's microphone): ~20 s of 48 kHz
+    #: 16-bit mono. The JSON endpoints keep their 64 KiB bound.
+    max_upload_bytes: int = Field(default=2 * 1024 * 1024, ge=1024, le=64 * 1024 * 1024)
     #: The voice replies are spoken in (espeak-ng voice name) and its speed in words per minute.
     tts_voice: str = "en-us"
     tts_speed: int = Field(default=175, ge=80, le=450)

@@ -20,7 +20,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from server.api import execution, health, media, understanding
+from server.api import execution, health, media, understanding, voice
 from server.batching import BatcherFullError
 from server.console import mount_console
 from server.execution.link import RobotLink
@@ -119,10 +119,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                            expose_headers=["X-Request-ID"])
 
     # Added last, so it is the outermost layer: every answer (CORS preflights included) is observed.
-    app.add_middleware(RequestObserver, metrics=metrics, max_body_bytes=MAX_BODY_BYTES)
+    app.add_middleware(RequestObserver, metrics=metrics, max_body_bytes=MAX_BODY_BYTES,
+                       body_limits={voice.TRANSCRIBE_PATH: settings.voice.max_upload_bytes})
     app.include_router(health.router)
     app.include_router(understanding.router)
     app.include_router(execution.router)
     app.include_router(media.router)
+    app.include_router(voice.router)
     mount_console(app)  # the web console at /, last: it never shadows the API, /docs or /metrics
     return app

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Mapping
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -21,10 +22,13 @@ log = logging.getLogger("uspilot.http")
 
 
 class RequestObserver:
-    def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int,
+                 body_limits: Mapping[str, int] | None = None) -> None:
         self.app = app
         self.metrics = metrics
         self.max_body_bytes = max_body_bytes
+        #: Paths that take larger bodies than the JSON endpoints (a recorded utterance), by exact path.
+        self.body_limits = dict(body_limits or {})
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -47,8 +51,9 @@ class RequestObserver:
 
         try:
             length = headers.get("content-length", "")
-            if length.isdigit() and int(length) > self.max_body_bytes:
-                await _too_large(send_with_id, self.max_body_bytes)
+            limit = self.body_limits.get(scope.get("path", ""), self.max_body_bytes)
+            if length.isdigit() and int(length) > limit:
+                await _too_large(send_with_id, limit)
             else:
                 await self.app(scope, receive, send_with_id)
         finally:

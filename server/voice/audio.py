@@ -7,6 +7,7 @@ resamples it (no scipy on the robot-side images): espeak-ng writes 22,050 Hz, ph
 
 from __future__ import annotations
 
+import io
 import wave
 from pathlib import Path
 
@@ -28,21 +29,26 @@ def read_wav(path: Path, rate: int = SAMPLE_RATE) -> np.ndarray:
     """The file's samples as int16 mono at ``rate``; a clear :class:`AudioInputError` otherwise."""
     if not path.is_file():
         raise AudioInputError(f"{path}: no such file")
+    return decode_wav(path.read_bytes(), str(path), rate)
+
+
+def decode_wav(data: bytes, name: str = "audio", rate: int = SAMPLE_RATE) -> np.ndarray:
+    """WAV bytes (a file's, or a browser upload's) as int16 mono at ``rate``; ``name`` goes in errors."""
     try:
-        with wave.open(str(path), "rb") as w:
+        with wave.open(io.BytesIO(data), "rb") as w:
             channels, width, source_rate = w.getnchannels(), w.getsampwidth(), w.getframerate()
             frames = w.readframes(w.getnframes())
     except (wave.Error, EOFError) as exc:
-        raise AudioInputError(f"{path}: not a PCM WAV file ({exc})") from None
+        raise AudioInputError(f"{name}: not a PCM WAV file ({exc})") from None
     if width != 2:
-        raise AudioInputError(f"{path}: {8 * width}-bit samples; 16-bit PCM is needed")
+        raise AudioInputError(f"{name}: {8 * width}-bit samples; 16-bit PCM is needed")
     if not MIN_RATE <= source_rate <= MAX_RATE:
-        raise AudioInputError(f"{path}: sample rate {source_rate} Hz is outside {MIN_RATE}..{MAX_RATE}")
-    samples = np.frombuffer(frames, dtype="<i2").astype(np.float64)
+        raise AudioInputError(f"{name}: sample rate {source_rate} Hz is outside {MIN_RATE}..{MAX_RATE}")
+    samples = np.frombuffer(frames[: len(frames) // 2 * 2], dtype="<i2").astype(np.float64)
     if channels > 1:
         samples = samples[: len(samples) // channels * channels].reshape(-1, channels).mean(axis=1)
     if samples.size == 0:
-        raise AudioInputError(f"{path}: holds no audio")
+        raise AudioInputError(f"{name}: holds no audio")
     return to_int16(resample(samples, source_rate, rate))
 
 

@@ -228,3 +228,29 @@ def test_uspilot_voice_wav_end_to_end(tmp_path: Path) -> None:
     assert turns[1]["intent"] == "robot" and turns[1]["valid"] and turns[1]["organ"] == "gallbladder", turns[1]
     assert turns[2]["intent"] is None and turns[3]["intent"] is None
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["reply-001.wav", "reply-002.wav"]
+
+
+def test_the_consoles_microphone_endpoint_transcribes_a_recording(client: TestClient, tmp_path: Path) -> None:
+    """POST /voice/transcribe: a browser-rate recording of "Hey Doctor, ..." comes back as the request
+    text with the wake word taken off; nothing is planned or executed by it."""
+    samples = read_wav(spoken(tmp_path, SCAN))
+    wav_48k = tmp_path / "browser.wav"
+    write_wav(wav_48k, np.repeat(samples, 3), rate=48000)  # what a browser's AudioContext records
+    resp = client.post("/voice/transcribe", content=wav_48k.read_bytes(), headers={"Content-Type": "audio/wav"})
+    assert resp.status_code == 200, resp.text
+    body = resp.json()
+    assert body["woke"] is True and body["recogniser"] == "domain"
+    assert "thyroid" in body["text"].lower() and "doctor" not in body["text"].lower()
+    assert body["audio_s"] == pytest.approx(len(samples) / SAMPLE_RATE, abs=0.01)
+
+
+def test_the_microphone_endpoint_refuses_bad_recordings(client: TestClient, settings: Settings) -> None:
+    not_wav = client.post("/voice/transcribe", content=b"RIFF-but-not-really", headers={"Content-Type": "audio/wav"})
+    assert not_wav.status_code == 422 and "not a PCM WAV" in not_wav.json()["detail"]
+    empty = client.post("/voice/transcribe", content=b"", headers={"Content-Type": "audio/wav"})
+    assert empty.status_code == 422 and "WAV recording" in empty.json()["detail"]
+    huge = client.post("/voice/transcribe", content=b"\0" * (settings.voice.max_upload_bytes + 1),
+                       headers={"Content-Type": "audio/wav"})
+    assert huge.status_code == 413 and str(settings.voice.max_upload_bytes) in huge.json()["detail"]
+    anonymous = client.post("/voice/transcribe", content=b"x", headers={"Authorization": ""})
+    assert anonymous.status_code == 401
