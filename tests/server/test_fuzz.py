@@ -31,6 +31,13 @@ REFUSALS_503 = ("offline", "unavailable", "queue holds")
 BASE = "http://testserver"
 
 
+@schemathesis.serializer("audio/wav")
+def _wav_bytes(_ctx: Any, value: Any) -> bytes:
+    """POST /voice/transcribe takes a recording: generated bodies go out as raw bytes (mostly not WAV,
+    which is the point: they must get a 4xx, never a 5xx)."""
+    return value if isinstance(value, bytes) else str(value).encode()
+
+
 def _send(client: TestClient, case: schemathesis.Case) -> Any:
     kwargs = case.as_transport_kwargs(base_url=BASE)
     body: dict[str, Any] = {}
