@@ -11,6 +11,7 @@ import pytest
 import redis
 
 from shared import ApiGraph, StreamNames, load_shipped_graph
+from tests.redis_keys import delete_prefix
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,9 +43,7 @@ def stream_names(redis_client: redis.Redis) -> Iterator[StreamNames]:
     """Stream names under a prefix unique to this test, and every key under it deleted afterwards."""
     names = StreamNames.for_robot("test-robot", prefix=f"uspilot-test-{uuid4().hex[:8]}")
     yield names
-    keys = list(redis_client.scan_iter(match=f"{names.prefix}:*", count=500))
-    if keys:
-        redis_client.delete(*keys)
+    delete_prefix(redis_client, names.prefix)
 
 
 @pytest.fixture(scope="session")

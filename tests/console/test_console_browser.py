@@ -24,12 +24,12 @@ from pathlib import Path
 from uuid import uuid4
 
 import pytest
-import redis
 import uvicorn
 
 from server.api.app import create_app
 from server.security.auth import new_token
 from server.settings import Settings
+from tests.redis_keys import delete_prefix_at
 
 pytestmark = pytest.mark.model
 
@@ -119,11 +119,7 @@ def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
         except subprocess.TimeoutExpired:
             agent.kill()
             agent.wait(timeout=10)
-        r = redis.Redis.from_url(redis_url)
-        keys = list(r.scan_iter(match=f"{prefix}:*", count=500))
-        if keys:
-            r.delete(*keys)
-        r.close()
+        delete_prefix_at(redis_url, prefix)
 
 
 @pytest.fixture(scope="module")

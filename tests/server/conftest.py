@@ -6,7 +6,6 @@ from collections.abc import Iterator
 from uuid import uuid4
 
 import pytest
-import redis
 from fastapi.testclient import TestClient
 
 from server.api.app import create_app
@@ -14,6 +13,7 @@ from server.llm import LLMBackend, get_backend
 from server.security.auth import new_token
 from server.services import Services, build_services
 from server.settings import Settings
+from tests.redis_keys import delete_prefix_at
 
 #: Plain tokens of the test app, by role (only their hashes are in the settings, as in production).
 OPERATOR_TOKEN, OPERATOR_SPEC = new_token("test-operator", "operator")
@@ -32,11 +32,7 @@ def settings(redis_url: str) -> Iterator[Settings]:
     yield Settings(redis_url=redis_url, redis_prefix=prefix, llm={"torch_threads": 1}, log_format="text",
                    auth={"tokens": [OPERATOR_SPEC.model_dump(), VIEWER_SPEC.model_dump()]},
                    audit={"outcome_poll_s": 0.5})
-    client = redis.Redis.from_url(redis_url)
-    keys = list(client.scan_iter(match=f"{prefix}:*", count=500))
-    if keys:
-        client.delete(*keys)
-    client.close()
+    delete_prefix_at(redis_url, prefix)
 
 
 @pytest.fixture(scope="session")

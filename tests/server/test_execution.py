@@ -25,6 +25,7 @@ from server.api.app import create_app
 from server.observability.audit import audit_stream, decode_audit
 from server.settings import Settings
 from shared.streams import ControlEnvelope, HeartbeatEnvelope, StreamNames, decode_entry, encode_entry
+from tests.redis_keys import delete_prefix_at
 from tests.server.conftest import OPERATOR_TOKEN, VIEWER_TOKEN, bearer
 
 pytestmark = pytest.mark.model
@@ -47,11 +48,7 @@ def _plan(steps: list[dict]) -> dict:
 def prefix(redis_url: str) -> Iterator[str]:
     p = f"uspilot-test-exec-{uuid4().hex[:8]}"
     yield p
-    r = redis.Redis.from_url(redis_url)
-    keys = list(r.scan_iter(match=f"{p}:*", count=500))
-    if keys:
-        r.delete(*keys)
-    r.close()
+    delete_prefix_at(redis_url, p)
 
 
 @pytest.fixture(scope="module")
