@@ -280,3 +280,42 @@ def test_redis_down_is_shown_and_refuses_execution(page, stack: Stack) -> None: 
         page.click("#execute")
         wait_js(page, "document.getElementById('error').textContent.startsWith('Redis is down')", "Redis down error")
         shot(page, "6-redis-down")
+
+
+def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, tmp_path: Path) -> None:
+    """The console's microphone in a real browser: Chromium's fake capture device plays a spoken
+    "Hey Doctor, ..." (espeak-ng, made now); the page records it, the server transcribes it offline
+    (POST /voice/transcribe) and the request box gets the command, which is then routed and planned."""
+    import numpy as np
+    from playwright.sync_api import sync_playwright
+
+    from server.voice.audio import SAMPLE_RATE, read_wav, write_wav
+    from server.voice.tts import synthesize
+
+    speech = read_wav(synthesize("Hey Doctor, please scan my thyroid.", tmp_path / "spoken.wav", "en-us", 160))
+    wav = tmp_path / "capture.wav"  # a second of silence on each side: the fake device loops the file
+    write_wav(wav, np.concatenate([np.zeros(SAMPLE_RATE, np.int16), speech, np.zeros(SAMPLE_RATE, np.int16)]))
+    record_s = len(speech) / SAMPLE_RATE + 1.5
+    fake_mic = ["--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
+                f"--use-file-for-fake-audio-capture={wav}"]
+    with sync_playwright() as p, tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
+        context = p.chromium.launch_persistent_context(profile, executable_path=chromium_path(), headless=True,
+                                                       args=CHROMIUM_ARGS + fake_mic, permissions=["microphone"],
+                                                       viewport={"width": 1280, "height": 1100})
+        try:
+            pg = context.new_page()
+            pg.set_default_timeout(STEP_S * 1000)
+            log_in(pg, stack, stack.token)
+            pg.wait_for_selector("#app:not([hidden])")
+            pg.click("#mic")
+            wait_js(pg, "document.getElementById('mic').dataset.recording === 'true'", "the microphone recording",
+                    timeout_s=20)
+            time.sleep(record_s)
+            pg.click("#mic")
+            wait_js(pg, "document.getElementById('request-text').value.toLowerCase().includes('thyroid')",
+                    "the spoken request in the request box", timeout_s=90)
+            assert "doctor" not in pg.input_value("#request-text").lower()  # the wake word is not the request
+            wait_js(pg, "document.getElementById('route-intent').textContent === 'robot'", "the spoken request routed")
+            shot(pg, "7-spoken-request")
+        finally:
+            context.close()
