@@ -213,6 +213,53 @@ def bench_baselines(
     _emit(report)
 
 
+@bench_app.command("understanding")
+def bench_understanding(
+    sections: Annotated[str, typer.Option(help="Comma-separated: router, success, qa.")] = "router,success,qa",
+    limit: Annotated[int | None, typer.Option(min=1, help="Quick run: N per router class, per success group, "
+                                                          "N QA questions.")] = None,
+    data: Annotated[Path, typer.Option(help="Question Set built by `uspilot data build` (router section).")] = Path(
+        "data/build/question_set.jsonl"),
+    records: Annotated[Path | None, typer.Option(help="Write each success-table request here as it finishes.")
+                       ] = None,
+    markdown: Annotated[Path | None, typer.Option(help="Also write the tables as Markdown here.")] = None,
+    decompose_adapter: Annotated[str | None, typer.Option(help='Success table: decompose with this adapter '
+                                                               '("robot"; default: the configured one).')] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object (no progress on stderr).")
+                       ] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """Router table (trained router vs zero-shot, semantic-router, direct fine-tune), the pipeline's success
+    rates by group, and QA answer quality (ROUGE-L, MiniLM cosine)."""
+    from server.bench.understanding import SECTIONS, run_understanding
+    from server.bench.understanding_report import markdown_tables
+    from server.llm.base import AdapterNotFoundError
+
+    chosen = [s.strip() for s in sections.split(",") if s.strip()]
+    bad = [s for s in chosen if s not in SECTIONS]
+    if not chosen or bad:
+        _fail(f"--sections takes a comma-separated subset of {', '.join(SECTIONS)}"
+              + (f" (not {', '.join(bad)})" if bad else ""))
+    if "router" in chosen and not data.is_file():
+        _fail(f"{data} not found: build it with `uspilot data build --shared ../shared/data`")
+    services = _services()
+    progress = None if as_json else (lambda m: typer.echo(m, err=True))
+    try:
+        report = run_understanding(services, sections=chosen, limit=limit, question_set=data, records=records,
+                                   decompose_adapter=decompose_adapter, progress=progress)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    except AdapterNotFoundError as exc:
+        _fail(exc.args[0])
+    finally:
+        services.close()
+    if out:
+        out.write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
+    if markdown:
+        markdown.write_text(markdown_tables(report))
+    _emit(report)
+
+
 @data_app.command("build")
 def data_build(
     shared: Annotated[Path | None, typer.Option(help="../shared/data; without it only the Instruction Set is built.")
@@ -265,6 +312,36 @@ def train_router_cmd(
         _fail(f"--layer must lie in 1..{llm.num_layers}")
     ckpt = train_router(llm, rows, layer=layer, seed=seed, epochs=epochs, eval_limit=eval_limit,
                         threshold=threshold, out=out or SHIPPED)
+    _emit(ckpt.metrics)
+
+
+@train_app.command("direct-router")
+def train_direct_router_cmd(
+    data: Annotated[Path, typer.Option(help="Question Set built by `uspilot data build`.")] = Path(
+        "data/build/question_set.jsonl"),
+    seed: Annotated[int, typer.Option()] = 0,
+    epochs: Annotated[int, typer.Option(min=1)] = 1,
+    lr: Annotated[float, typer.Option(min=0.0)] = 5e-4,
+    batch_size: Annotated[int, typer.Option(min=1)] = 16,
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train the direct fine-tune router baseline (LoRA, the LLM emits the class word); writes its metrics JSON."""
+    from server.llm import get_backend
+    from server.router.direct_finetune import SHIPPED as DIRECT_SHIPPED
+    from server.settings import get_settings
+    from server.train.direct_router import train_direct_router
+    from server.train.router import load_question_set
+
+    try:
+        rows = load_question_set(data)
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+    llm = get_backend(get_settings().llm)
+    model_dir = getattr(llm, "model_dir", None)
+    if model_dir is None:
+        _fail("the direct fine-tune needs a local model (the embedded or hf backend)")
+    ckpt = train_direct_router(model_dir, llm.name, rows, seed=seed, epochs=epochs, lr=lr, batch_size=batch_size,
+                               out=out or DIRECT_SHIPPED)
     _emit(ckpt.metrics)
 
 
