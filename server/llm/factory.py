@@ -21,10 +21,10 @@ def load_backend(cfg: LLMSettings) -> LLMBackend:
         from server.llm.hf_causal import HFCausalLM
 
         gguf = locate_gguf(cfg.gguf_package, cfg.gguf_file)
-        return HFCausalLM(ensure_converted(gguf, cfg.cache_dir), name=f"embedded:{gguf.stem}",
-                          dtype=cfg.dtype, device=cfg.device, max_new_tokens=cfg.max_new_tokens,
-                          max_input_tokens=cfg.max_input_tokens, attn_implementation=cfg.attn_implementation,
-                          prompt_lookup_tokens=cfg.prompt_lookup_tokens)
+        return _with_adapters(HFCausalLM(
+            ensure_converted(gguf, cfg.cache_dir), name=f"embedded:{gguf.stem}", dtype=cfg.dtype, device=cfg.device,
+            max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens,
+            attn_implementation=cfg.attn_implementation, prompt_lookup_tokens=cfg.prompt_lookup_tokens), cfg)
     if cfg.backend == "hf":
         from server.llm.hf_causal import HFCausalLM
 
@@ -32,13 +32,31 @@ def load_backend(cfg: LLMSettings) -> LLMBackend:
             raise ModelNotAvailableError(
                 f"USPILOT_LLM__MODEL_PATH={cfg.model_path} is not a Hugging Face checkpoint folder "
                 "(it needs config.json and weights; download one with `huggingface-cli download`)")
-        return HFCausalLM(cfg.model_path, name=f"hf:{cfg.model_path.name}", dtype=cfg.dtype, device=cfg.device,
-                          max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens,
-                          attn_implementation=cfg.attn_implementation, prompt_lookup_tokens=cfg.prompt_lookup_tokens)
+        return _with_adapters(HFCausalLM(
+            cfg.model_path, name=f"hf:{cfg.model_path.name}", dtype=cfg.dtype, device=cfg.device,
+            max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens,
+            attn_implementation=cfg.attn_implementation, prompt_lookup_tokens=cfg.prompt_lookup_tokens), cfg)
     from server.llm.openai_http import OpenAICompatibleLLM
 
     return OpenAICompatibleLLM(cfg.openai_base_url, cfg.openai_model, cfg.openai_api_key, cfg.openai_timeout_s,
                                cfg.max_new_tokens)
+
+
+def _with_adapters(llm, cfg: LLMSettings):  # type: ignore[no-untyped-def]
+    """``llm`` with its knowledge adapters attached: the configured checkpoints (an error if one does not
+    fit the model), or the shipped ones that were trained on this model (others are skipped: they
+    belong to the embedded model, and an 8B checkpoint has its own)."""
+    from server.llm.adapters import AdapterCheckpoint, shipped_adapters
+
+    if cfg.adapters is not None:
+        missing = [p for p in cfg.adapters if not p.is_file()]
+        if missing:
+            raise ModelNotAvailableError(f"adapter checkpoints not found: {', '.join(map(str, missing))}")
+        llm.load_adapters(cfg.adapters)
+        return llm
+    fitting = [p for p in shipped_adapters() if AdapterCheckpoint.load(p).model_name == llm.name]
+    llm.load_adapters(fitting)
+    return llm
 
 
 def get_backend(cfg: LLMSettings) -> LLMBackend:

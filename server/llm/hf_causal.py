@@ -7,6 +7,7 @@ cache below is shared state. Batching concurrent requests is the job of a micro-
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import threading
 from collections import OrderedDict
@@ -17,6 +18,7 @@ from pathlib import Path
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer, StoppingCriteria, StoppingCriteriaList
 
+from server.llm.adapters.module import AdapterBank, AdapterCheckpoint, KnowledgeAdapter
 from server.llm.base import HiddenStates, LLMBackend, cut_at_stop
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -47,6 +49,8 @@ class HFCausalLM(LLMBackend):
         self._lock = threading.Lock()
         self._prefix_cache: OrderedDict[str, tuple[torch.Tensor, object]] = OrderedDict()
         self._contexts_cache: OrderedDict[tuple[str, ...], _ContextBatch] = OrderedDict()
+        #: Knowledge adapters (server/llm/adapters/), attached by :meth:`load_adapters`; None until then.
+        self.adapter_bank: AdapterBank | None = None
 
     # -- shape -------------------------------------------------------------------------------------
     @property
@@ -56,6 +60,49 @@ class HFCausalLM(LLMBackend):
     @property
     def hidden_size(self) -> int:
         return int(self.model.config.hidden_size)
+
+    @property
+    def adapters(self) -> tuple[str, ...]:
+        return self.adapter_bank.names if self.adapter_bank is not None else ()
+
+    def load_adapters(self, paths: Sequence[Path]) -> None:
+        """Attach the adapter checkpoints in ``paths`` (hooks on the top-L attention layers).
+
+        An adapter trained on another base model is refused: its prompts live in that model's space.
+        """
+        for path in paths:
+            ckpt = AdapterCheckpoint.load(Path(path))
+            if ckpt.model_name != self.name:
+                raise ValueError(f"adapter {path} was trained on {ckpt.model_name!r}, not {self.name!r}")
+            self.attach_adapter(ckpt.module())
+
+    def attach_adapter(self, adapter: KnowledgeAdapter) -> None:
+        """Add ``adapter`` (frozen, on this model's device), creating the bank for its layer count."""
+        if self.adapter_bank is None:
+            self.adapter_bank = AdapterBank.for_model(self.model, n_layers=adapter.n_layers)
+        adapter.to(self.device).requires_grad_(False)
+        with self._lock:
+            self.adapter_bank.add(adapter)
+
+    def row_adapters(self, adapter: str | Sequence[str | None] | None, n: int) -> list[str | None]:
+        """One resolved adapter name (None = base) per row: a single name for all rows, or one per row."""
+        if adapter is None or isinstance(adapter, str):
+            return [self.resolve_adapter(adapter)] * n
+        if len(adapter) != n:
+            raise ValueError(f"{len(adapter)} adapters for {n} prompts")
+        return [self.resolve_adapter(a) for a in adapter]
+
+    def _selecting(self, rows: Sequence[str | None]):  # type: ignore[no-untyped-def]
+        if self.adapter_bank is None or all(r is None for r in rows):
+            return contextlib.nullcontext()
+        return self.adapter_bank.selecting(rows)
+
+    def logits(self, texts: Sequence[str], adapter: str | Sequence[str | None] | None = None) -> torch.Tensor:
+        """(batch, tokens, vocab) logits of a right-padded batch, each row with its own adapter."""
+        rows = self.row_adapters(adapter, len(texts))
+        enc = self._encode(texts, "right")
+        with self._lock, torch.inference_mode(), self._selecting(rows):
+            return self.model(**enc, use_cache=False).logits
 
     # -- prompts -----------------------------------------------------------------------------------
     def chat_prompt(self, user: str, system: str | None = None) -> str:
@@ -124,10 +171,11 @@ class HFCausalLM(LLMBackend):
 
     # -- generation --------------------------------------------------------------------------------
     def generate(self, prompts: Sequence[str], max_new_tokens: int | None = None,
-                 adapter: str | None = None, stop: Sequence[str] = ()) -> list[str]:
+                 adapter: str | Sequence[str | None] | None = None, stop: Sequence[str] = ()) -> list[str]:
+        """``adapter``: one name for every prompt, or one per prompt (a mixed batch, one forward a step)."""
         if not prompts:
             return []
-        self.resolve_adapter(adapter)
+        rows = self.row_adapters(adapter, len(prompts))
         enc = self._encode(prompts, "left")
         budget = min(max_new_tokens or self.max_new_tokens, self.max_new_tokens)
         start = enc["input_ids"].shape[1]
@@ -142,7 +190,7 @@ class HFCausalLM(LLMBackend):
             # wording, so a decomposition takes ~1/3.4 of the time. transformers does this for one
             # sequence only; batched calls decode plainly.
             extra["prompt_lookup_num_tokens"] = self.prompt_lookup_tokens
-        with self._lock, torch.inference_mode():
+        with self._lock, torch.inference_mode(), self._selecting(rows):
             out = self.model.generate(
                 **enc, max_new_tokens=budget, do_sample=False, temperature=None, top_p=None, top_k=None,
                 pad_token_id=self.tokenizer.pad_token_id, eos_token_id=self.tokenizer.eos_token_id, **extra)
