@@ -58,6 +58,9 @@ class LLMSettings(BaseModel):
     #: A generation is never allowed to run unbounded.
     max_new_tokens: int = Field(default=160, ge=1, le=2048)
     max_input_tokens: int = Field(default=2048, ge=64)
+    #: Knowledge-adapter checkpoints (LLaMA-Adapter) loaded next to an in-process model: None means the
+    #: ones shipped in server/llm/adapters/weights/ (qa.pt, robot.pt), [] none. See docs/adapters.md.
+    adapters: list[Path] | None = None
 
 
 class RouterSettings(BaseModel):
@@ -91,10 +94,16 @@ class PlannerSettings(BaseModel):
     live_stop_threshold: float = Field(default=0.9, ge=0.5, le=1.0)
     max_subtasks: int = Field(default=10, ge=1, le=20)
     subtask_tokens: int = Field(default=120, ge=16, le=512)
+    #: The knowledge adapter the decomposition runs with ("base": none; "robot": the Instruction Set
+    #: adapter, with its zero-shot prompt). Chosen by measurement: docs/adapters.md.
+    decompose_adapter: str = "base"
 
 
 class AnswerSettings(BaseModel):
     answer_tokens: int = Field(default=96, ge=8, le=1024)
+    #: The knowledge adapter /answer uses when a request names none ("base": the base model; "qa": the
+    #: ultrasound QA adapter). Chosen by measurement: docs/adapters.md.
+    adapter: str = "base"
 
 
 class ExecutionSettings(BaseModel):
