@@ -136,9 +136,19 @@ def plan(text: TextArg = None, file: FileOpt = None) -> None:
 
 
 @app.command()
-def answer(text: TextArg = None, file: FileOpt = None) -> None:
+def answer(text: TextArg = None, file: FileOpt = None,
+           adapter: Annotated[str | None, typer.Option(help='"base", "qa" (default: settings answer.adapter).')] = None
+           ) -> None:
     """Answer questions with the QA model."""
-    _run_each(text, file, lambda s, t: s.qa.answer(t).model_dump(mode="json"))
+    from server.llm.base import AdapterNotFoundError
+
+    def handle(s: Services, t: str) -> dict:
+        try:
+            return s.qa.answer(t, adapter).model_dump(mode="json")
+        except AdapterNotFoundError as exc:
+            _fail(exc.args[0])
+            raise
+    _run_each(text, file, handle)
 
 
 @app.command()
@@ -315,6 +325,37 @@ def train_router_cmd(
     _emit(ckpt.metrics)
 
 
+@train_app.command("adapter")
+def train_adapter_cmd(
+    task: Annotated[str, typer.Argument(help="qa (ultrasound QA) or robot (Instruction Set → numbered subtasks).")],
+    steps: Annotated[int | None, typer.Option(min=1, help="Optimiser steps (default: qa 80, robot 60, "
+                                                       "~10 min each on a loaded 2-core CPU).")] = None,
+    batch_size: Annotated[int, typer.Option(min=1)] = 8,
+    lr: Annotated[float, typer.Option(min=0.0)] = 1e-2,
+    seed: Annotated[int, typer.Option()] = 0,
+    max_tokens: Annotated[int, typer.Option(min=16, help="Prompt + target tokens kept per example.")] = 160,
+    data: Annotated[Path | None, typer.Option(help="JSONL data (default: the project's set for TASK).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train a LLaMA-Adapter (prompts + zero-init gates in the top 24 layers); writes the .pt and a metrics JSON."""
+    from server.llm import get_backend
+    from server.llm.hf_causal import HFCausalLM
+    from server.settings import get_settings
+    from server.train.adapter import DEFAULT_STEPS, AdapterTrainConfig, train_adapter
+
+    if task not in ("qa", "robot"):
+        _fail(f"unknown adapter {task!r}: choose qa or robot")
+    llm = get_backend(get_settings().llm)
+    if not isinstance(llm, HFCausalLM):
+        _fail("adapters train on an in-process model (USPILOT_LLM__BACKEND=embedded or hf)")
+    cfg = AdapterTrainConfig(steps=steps or DEFAULT_STEPS[task], batch_size=batch_size, lr=lr, seed=seed, max_tokens=max_tokens)
+    try:
+        metrics = train_adapter(llm, task, cfg=cfg, data=data, out=out)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    _emit({k: v for k, v in metrics.items() if k != "loss_curve"})
+
+
 @train_app.command("direct-router")
 def train_direct_router_cmd(
     data: Annotated[Path, typer.Option(help="Question Set built by `uspilot data build`.")] = Path(
@@ -441,6 +482,27 @@ def bench_planner_speed(
     if out:
         out.write_text(json.dumps(report, indent=2) + "\n")
     _emit(report)
+
+
+@bench_app.command("adapters")
+def bench_adapters_cmd(
+    qa_limit: Annotated[int, typer.Option(help="Held-out QA questions answered per adapter (0 = all 72).")] = 0,
+    plan_limit: Annotated[int, typer.Option(help="Instruction Set test requests planned per adapter (0 = all).")] = 60,
+    part: Annotated[list[str] | None, typer.Option(help="qa and/or plan (default both).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write the report here (JSON).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the whole report, samples included.")] = False,
+) -> None:
+    """Base model vs knowledge adapters: QA ROUGE-L on held-out questions, planner exact chain on the test split."""
+    from server.bench.adapters import run_adapter_bench, write_report
+
+    parts = part or ["qa", "plan"]
+    if any(p not in ("qa", "plan") for p in parts):
+        _fail("--part takes qa or plan")
+    report = run_adapter_bench(_services(), qa_limit=qa_limit or None, plan_limit=plan_limit or None, parts=parts)
+    if out is not None:
+        write_report(report, out)
+    _emit(report if as_json else {k: ({kk: vv for kk, vv in v.items() if kk != "samples"} if isinstance(v, dict) else v)
+                                  for k, v in report.items()})
 
 
 @bench_app.command("plan")

@@ -25,6 +25,9 @@ _EXAMPLES: tuple[tuple[str, str], ...] = (
 #: The prompt ends inside the first step so the model cannot wander off the format.
 _OPENING = "Step 1."
 
+#: The knowledge adapter trained on the Instruction Set (``uspilot train adapter robot``).
+ROBOT_ADAPTER = "robot"
+
 _STEP = re.compile(r"Step\s*\d+\s*[.:)]\s*", re.IGNORECASE)
 _DONE = re.compile(r"^\s*done\b", re.IGNORECASE)
 
@@ -36,6 +39,12 @@ def decomposition_prompt(request: str, examples: Sequence[tuple[str, str]] = _EX
     """
     shots = "".join(f"Request: {r}\nSteps: {s}\n\n" for r, s in examples)
     return f"{header}{shots}Request: {request.strip()}\nSteps: {_OPENING}"
+
+
+def adapter_prompt(request: str, header: str = _HEADER) -> str:
+    """The zero-shot prompt the robot adapter is trained on and runs with: the adapter has learned the
+    step format, so the few-shot examples (~300 tokens a decomposition) are not needed."""
+    return f"{header}Request: {request.strip()}\nSteps: {_OPENING}"
 
 
 def format_steps(subtasks: Sequence[str]) -> str:
@@ -64,7 +73,9 @@ def parse_subtasks(text: str, limit: int) -> list[str]:
 def decompose(llm: LLMBackend, request: str, *, limit: int, max_new_tokens: int,
               adapter: str | None = None, prompt: str | None = None) -> tuple[list[str], str]:
     """(subtasks, raw step text) for one request (``prompt``: a ready prompt from :func:`decomposition_prompt`)."""
-    continuation = llm.generate([prompt or decomposition_prompt(request)], max_new_tokens=max_new_tokens,
+    if prompt is None:
+        prompt = adapter_prompt(request) if llm.resolve_adapter(adapter) == ROBOT_ADAPTER else decomposition_prompt(request)
+    continuation = llm.generate([prompt], max_new_tokens=max_new_tokens,
                                 adapter=adapter, stop=["Done", "\nRequest:", "\n\n"])[0]
     raw = f"{_OPENING} {continuation}"
     return parse_subtasks(raw, limit), raw

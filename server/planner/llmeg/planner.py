@@ -92,7 +92,7 @@ class LLMEGPlanner:
 
     def __init__(self, llm: LLMBackend, graph: ApiGraph, checkpoint: PlannerCheckpoint, features: CachedFeatures, *,
                  max_subtasks: int, subtask_tokens: int, order: OrderMode = "llm", beam_width: int = 3,
-                 detect_live_commands: bool = True) -> None:
+                 detect_live_commands: bool = True, decompose_adapter: str = "base") -> None:
         checkpoint.check_graph(graph)
         self.llm = llm
         self.graph = graph
@@ -103,7 +103,9 @@ class LLMEGPlanner:
         self.subtask_tokens = subtask_tokens
         self.chooser = make_chooser("channel", llm, graph)
         self.live = LiveCommandDetector(llm, graph) if detect_live_commands else None
-        self.method = f"{METHOD}:{order}"
+        #: The knowledge adapter the decomposition uses when a call names none (settings: planner.decompose_adapter).
+        self.decompose_adapter = llm.resolve_adapter(decompose_adapter) or "base"
+        self.method = f"{METHOD}:{order}" + ("" if self.decompose_adapter == "base" else f"+adapter:{self.decompose_adapter}")
 
     # -- the stages ------------------------------------------------------------------------------
     def order(self, request: str, subtasks: Sequence[str], selection: Selection) -> OrderedPlan:
@@ -129,7 +131,7 @@ class LLMEGPlanner:
             return live_control_output(self.graph, request, api, self.method, (time.perf_counter() - t0) * 1e3)
         t1 = time.perf_counter()
         subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks, max_new_tokens=self.subtask_tokens,
-                                  adapter=adapter)
+                                  adapter=adapter or self.decompose_adapter)
         subtasks = subtasks or [request]
         t2 = time.perf_counter()
         inputs = step_inputs(self.selector.features, request, subtasks, remember=False)
