@@ -109,15 +109,29 @@ class Services:
         route = self.router.route(text)
         if self.live_head is not None and route.intent != Intent.robot and self.live_head.detect(text) is not None:
             return self._live_route(route)
-        return route
+        return self._serving(route)
+
+    def _serving(self, route: RouteResult) -> RouteResult:
+        """``route`` naming the adapter that will actually serve it: the router picks the class's adapter
+        (the paper's P_l), and the settings decide whether that adapter is on (answer.adapter,
+        planner.decompose_adapter: only where it measured better than the base model)."""
+        if route.adapter is None:
+            return route
+        if route.intent == Intent.robot:
+            used = getattr(self.planner, "decompose_adapter", "base")
+        elif route.adapter == CLASS_ADAPTER["medical"]:
+            used = self.qa.default_adapter
+        else:
+            used = route.adapter
+        return route if used == route.adapter else route.model_copy(update={"adapter": used})
 
     def _live_route(self, route: RouteResult) -> RouteResult:
-        adapter = CLASS_ADAPTER["robot"] if CLASS_ADAPTER["robot"] in self.llm.adapters else "base"
-        return RouteResult(intent=Intent.robot, scores=route.scores, adapter=adapter,
+        return RouteResult(intent=Intent.robot, scores=route.scores, adapter=getattr(self.planner, "decompose_adapter", "base"),
                            method=f"{route.method}+{self.live_head.method}")  # type: ignore[union-attr]
 
-    def answer(self, text: str) -> Answer:
-        return self.qa.answer(check_request_text(text))
+    def answer(self, text: str, adapter: str | None = None) -> Answer:
+        """The QA answer, with ``adapter`` (None: the configured default; unknown: AdapterNotFoundError)."""
+        return self.qa.answer(check_request_text(text), adapter)
 
     def plan(self, text: str) -> PlanResult:
         """Live check, route, then (for commands) decompose, select and validate. Questions get an empty plan.
@@ -142,7 +156,7 @@ class Services:
                 live_api = self.planner.live.detect(text)
             timings["live_check"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
-        route = self.router.route(text)
+        route = self._serving(self.router.route(text))
         timings["route"] = (time.perf_counter() - t0) * 1e3
         if live_api is not None:
             if route.intent != Intent.robot:
@@ -224,7 +238,7 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
         features = build_features(checkpoint.features, llm, settings.llm.cache_dir)  # type: ignore[arg-type]
         return LLMEGPlanner(llm, graph, checkpoint, features, max_subtasks=cfg.max_subtasks,
                             subtask_tokens=cfg.subtask_tokens, order=cfg.order, beam_width=cfg.beam_width,
-                            detect_live_commands=detect)
+                            detect_live_commands=detect, decompose_adapter=cfg.decompose_adapter)
     except CheckpointError as exc:
         raise ModelNotAvailableError(f"{exc}; or set USPILOT_PLANNER__METHOD=prompted") from None
 
@@ -246,5 +260,6 @@ def build_services(settings: Settings, batch_observer: BatchObserver | None = No
     return Services(
         settings=settings, llm=llm, graph=graph, router=router,
         planner=build_planner(settings, llm, graph),
-        qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens), live_head=live_head,
+        qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens, default_adapter=settings.answer.adapter),
+        live_head=live_head,
     )

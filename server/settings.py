@@ -102,8 +102,9 @@ class PlannerSettings(BaseModel):
 class AnswerSettings(BaseModel):
     answer_tokens: int = Field(default=96, ge=8, le=1024)
     #: The knowledge adapter /answer uses when a request names none ("base": the base model; "qa": the
-    #: ultrasound QA adapter). Chosen by measurement: docs/adapters.md.
-    adapter: str = "base"
+    #: ultrasound QA adapter). "qa" by measurement: ROUGE-L 0.170 vs 0.148 for the base model on the 72
+    #: held-out ultrasound questions (docs/adapters.md).
+    adapter: str = "qa"
 
 
 class ExecutionSettings(BaseModel):

@@ -18,6 +18,13 @@ class TextRequest(BaseModel):
                       examples=["Scan the patient's liver and send the report to hepatology."])
 
 
+class AnswerRequest(TextRequest):
+    """A question, optionally with the knowledge adapter to answer it with."""
+
+    adapter: str | None = Field(default=None, description='"base", "qa" (the ultrasound QA adapter), or omitted '
+                                "for the configured default; an adapter that is not loaded answers 422.")
+
+
 class RouteResponse(BaseModel):
     intent: str
     scores: dict[str, float]

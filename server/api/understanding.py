@@ -7,6 +7,7 @@ and recorded in the metrics; every request, route and plan goes to the audit str
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from typing import Any
@@ -19,6 +20,7 @@ from starlette.concurrency import run_in_threadpool
 from server.api.deps import AuditDep, MetricsDep, ServicesDep, ViewerDep, valid_text
 from server.api.execution import LinkDep, audited_control, session_json, start_session
 from server.api.schemas import (
+    AnswerRequest,
     AnswerResponse,
     PlanRequest,
     PlanResponse,
@@ -28,6 +30,7 @@ from server.api.schemas import (
     TextRequest,
 )
 from server.execution.link import live_control_action
+from server.llm.base import AdapterNotFoundError
 from server.planner.llmeg.planner import ReplanError
 from server.security.auth import AuthError, check_control_role, check_role
 from server.services import ReplanUnavailableError, checked_plan_json
@@ -121,10 +124,14 @@ async def replan(body: ReplanRequest, services: ServicesDep, who: ViewerDep, aud
 
 
 @router.post("/answer", response_model=AnswerResponse, summary="Answer a question")
-async def answer(body: TextRequest, services: ServicesDep, who: ViewerDep, audit: AuditDep,
+async def answer(body: AnswerRequest, services: ServicesDep, who: ViewerDep, audit: AuditDep,
                  metrics: MetricsDep) -> AnswerResponse:
     text = valid_text(body.text)
+    try:
+        services.llm.resolve_adapter(body.adapter)
+    except AdapterNotFoundError as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=exc.args[0]) from exc
     await audit.record("request", who.name, endpoint="/answer", text=text)
-    out = await _timed("answer", services.qa.answer, text)
+    out = await _timed("answer", functools.partial(services.qa.answer, adapter=body.adapter), text)
     metrics.observe_stages("answer", out["timings_ms"])
     return AnswerResponse(**out)

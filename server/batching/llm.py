@@ -1,7 +1,7 @@
 """An :class:`LLMBackend` that sends every model call through one :class:`MicroBatcher`.
 
-Batchable calls (hidden states at the same layers, generations with the same budget, adapter and
-stop strings, scored pairs) from concurrent requests are concatenated into one forward and split
+Batchable calls (hidden states at the same layers, generations with the same budget and stop
+strings — whatever their knowledge adapters: each row keeps its own, in one forward —, scored pairs) from concurrent requests are concatenated into one forward and split
 back per caller; the rest (prefix-cached scoring) run alone but still on the batcher's one worker,
 so model calls never contend for the two cores.
 """
@@ -53,8 +53,12 @@ class BatchedLLM(LLMBackend):
         if op == "hidden":
             return split_hidden_states(self.inner.hidden_states(flat, list(key[1])), sizes)
         if op == "generate":
-            _, budget, adapter, stop = key
-            return _split(self.inner.generate(flat, max_new_tokens=budget, adapter=adapter, stop=stop), sizes)
+            _, budget, stop = key
+            prompts, rows = [p for p, _ in flat], [a for _, a in flat]
+            # One name when the batch agrees (any backend), else one per row (the in-process model's
+            # adapter bank runs a mixed batch in one forward: the paper's P_l per request).
+            adapter = rows[0] if len(set(rows)) == 1 else rows
+            return _split(self.inner.generate(prompts, max_new_tokens=budget, adapter=adapter, stop=stop), sizes)
         if op == "pairs":
             return _split(self.inner.score_pairs(flat), sizes)
         raise ValueError(f"unknown batch operation {op!r}")
@@ -90,8 +94,8 @@ class BatchedLLM(LLMBackend):
                  stop: Sequence[str] = ()) -> list[str]:
         if not prompts:
             return []
-        self.resolve_adapter(adapter)  # refuse an unknown adapter in the caller, not in the batch
-        return self.batcher.call(("generate", max_new_tokens, adapter, tuple(stop)), list(prompts))
+        used = self.resolve_adapter(adapter)  # refuse an unknown adapter in the caller, not in the batch
+        return self.batcher.call(("generate", max_new_tokens, tuple(stop)), [(p, used) for p in prompts])
 
     def score(self, context: str, candidates: Sequence[str], prefix: str = "") -> list[float]:
         return self._solo(lambda: self.inner.score(context, candidates, prefix))

@@ -72,15 +72,24 @@ def qa_bench(llm: LLMBackend, rows: Sequence[dict], adapters: Sequence[str], *, 
     return out
 
 
-def plan_bench(planner: Any, rows: Sequence[dict], adapters: Sequence[str], progress: bool = True) -> dict[str, Any]:
-    """Exact API chain (and chain with arguments) of the LLMEG planner, per decomposition adapter."""
-    out: dict[str, Any] = {"n_test": len(rows), "adapters": {}}
+def plan_bench(services: Any, rows: Sequence[dict], adapters: Sequence[str], progress: bool = True) -> dict[str, Any]:
+    """Exact API chain (and chain with arguments) of the whole /plan pipeline (live head, router, LLMEG),
+    per decomposition adapter (the planner's default swapped for the run, as the setting would)."""
+    out: dict[str, Any] = {"n_test": len(rows), "pipeline": "services.plan (live head → router → LLMEG)",
+                           "adapters": {}}
+    planner = services.planner
+    default = planner.decompose_adapter
     for name in adapters:
         t0 = time.perf_counter()
         chain = args = 0
         by_kind: dict[str, list[int]] = {}
-        for r in tqdm(rows, desc=f"plan {name}", disable=not progress):
-            plan = planner.plan(r["instruction"], adapter=name).plan
+        planner.decompose_adapter = name
+        try:
+            plans = [services.plan(r["instruction"]).plan
+                     for r in tqdm(rows, desc=f"plan {name}", disable=not progress)]
+        finally:
+            planner.decompose_adapter = default
+        for r, plan in zip(rows, plans, strict=True):
             got = [(s.api, s.args) for s in plan.steps]
             want = [(c["api"], c["args"]) for c in r["api"]]
             ok = [a for a, _ in got] == [a for a, _ in want]
@@ -125,7 +134,7 @@ def run_adapter_bench(services: Any, *, qa_limit: int | None, plan_limit: int | 
     if "plan" in parts:
         rows = [r for r in _jsonl(plan_data or ROBOT_DATA) if r.get("split") == "test"]
         names = ["base", *(["robot"] if "robot" in llm.adapters else [])]
-        report["plan"] = plan_bench(services.planner, stratified_rows(rows, plan_limit), names, progress=progress)
+        report["plan"] = plan_bench(services, stratified_rows(rows, plan_limit), names, progress=progress)
     return report
 
 

@@ -14,6 +14,8 @@ from server.llm.base import LLMBackend
 from shared.routing import Answer
 
 METHOD = "base-model"
+#: The method name of answers written with a knowledge adapter (server/llm/adapters/).
+ADAPTER_METHOD = "llama-adapter"
 
 _SENTENCE_END = re.compile(r"[.!?](?=\s|$)")
 
@@ -25,19 +27,24 @@ def trim_to_sentence(text: str) -> str:
 
 
 class BaseModelQA:
-    """Answers questions with the base model (no adapter)."""
+    """Answers questions with the base model, or with a knowledge adapter (``default_adapter``, or the one
+    a request names). Every answer names the adapter and the method that wrote it."""
 
-    method = METHOD
-
-    def __init__(self, llm: LLMBackend, *, max_new_tokens: int) -> None:
+    def __init__(self, llm: LLMBackend, *, max_new_tokens: int, default_adapter: str = "base") -> None:
         self.llm = llm
         self.max_new_tokens = max_new_tokens
+        self.default_adapter = llm.resolve_adapter(default_adapter) or "base"
+
+    @property
+    def method(self) -> str:
+        return METHOD if self.default_adapter == "base" else ADAPTER_METHOD
 
     def answer_many(self, questions: Sequence[str], adapter: str | None = None) -> list[Answer]:
+        used = self.llm.resolve_adapter(adapter or self.default_adapter) or "base"
         prompts = [self.llm.chat_prompt(q.strip()) for q in questions]
-        texts = self.llm.generate(prompts, max_new_tokens=self.max_new_tokens, adapter=adapter)
-        used = self.llm.resolve_adapter(adapter) or "base"
-        return [Answer(text=trim_to_sentence(t), adapter=used, method=METHOD) for t in texts]
+        texts = self.llm.generate(prompts, max_new_tokens=self.max_new_tokens, adapter=used)
+        method = METHOD if used == "base" else ADAPTER_METHOD
+        return [Answer(text=trim_to_sentence(t), adapter=used, method=method) for t in texts]
 
     def answer(self, question: str, adapter: str | None = None) -> Answer:
         return self.answer_many([question], adapter)[0]

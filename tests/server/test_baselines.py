@@ -89,7 +89,7 @@ def test_a_question_gets_an_empty_plan(services: Services) -> None:
 
 @pytest.mark.model
 def test_qa_baseline_answers(services: Services) -> None:
-    answer = services.answer("What organ does a gallbladder ultrasound look at?")
+    answer = services.answer("What organ does a gallbladder ultrasound look at?", adapter="base")
     assert len(answer.text.split()) >= 5 and answer.text[-1] in ".!?"
     assert answer.adapter == "base" and answer.method == "base-model"
 

@@ -13,7 +13,7 @@ def test_health_reports_model_graph_and_redis(client: TestClient) -> None:
     assert body["status"] == "ok" and body["redis"] is True
     assert body["model"].startswith("embedded:SmolLM2")
     assert body["graph_id"] == "ultrasound"
-    assert body["methods"] == {"route": "hidden-state-mlp", "plan": "llmeg:aligned", "answer": "base-model"}
+    assert body["methods"] == {"route": "hidden-state-mlp", "plan": "llmeg:aligned", "answer": "llama-adapter"}
 
 
 def test_route_endpoint(client: TestClient) -> None:
@@ -41,7 +41,9 @@ def test_plan_endpoint_for_a_question_has_no_steps(client: TestClient) -> None:
 
 def test_answer_endpoint(client: TestClient) -> None:
     body = client.post("/answer", json={"text": "What is an ultrasound gel for?"}).json()
-    assert body["text"] and body["method"] == "base-model"
+    assert body["text"] and body["method"] == "llama-adapter" and body["adapter"] == "qa"  # the default, by measurement
+    base = client.post("/answer", json={"text": "What is an ultrasound gel for?", "adapter": "base"}).json()
+    assert base["text"] and base["method"] == "base-model" and base["adapter"] == "base"
 
 
 @pytest.mark.parametrize("path", ["/route", "/plan", "/answer"])
