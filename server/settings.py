@@ -95,7 +95,9 @@ class PlannerSettings(BaseModel):
     max_subtasks: int = Field(default=10, ge=1, le=20)
     subtask_tokens: int = Field(default=120, ge=16, le=512)
     #: The knowledge adapter the decomposition runs with ("base": none; "robot": the Instruction Set
-    #: adapter, with its zero-shot prompt). Chosen by measurement: docs/adapters.md.
+    #: adapter, with its zero-shot prompt). "base" by measurement (docs/adapters.md): on 60 test requests
+    #: "robot" plans more exactly (0.567 vs 0.467) but worse on direct commands (0.35 vs 0.45) and 3.5x
+    #: slower (no few-shot text for prompt-lookup drafts), past /plan's latency budget.
     decompose_adapter: str = "base"
 
 
