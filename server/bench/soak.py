@@ -204,7 +204,7 @@ def redis_snapshot(r: redis.Redis, prefix: str) -> dict[str, Any]:
         kind = kind.decode() if isinstance(kind, bytes) else kind
         if kind == "stream":
             streams[key] = int(r.xlen(key))
-        elif kind == "hash":
+        elif kind == "hash" and ":session:" not in key:  # session records: counted by the key count, TTL'd
             hashes[key] = int(r.hlen(key))
     used = int(r.info("memory")["used_memory"])
     return {"streams": streams, "hashes": hashes, "keys": keys, "prefix_mb": round(prefix_bytes / _MB, 2),
