@@ -213,3 +213,12 @@ def test_micro_batcher_serves_mixed_adapters_in_one_forward(hf: HFCausalLM, test
             batched.generate([prompt], max_new_tokens=2, adapter="no_such_adapter")
     finally:
         batched.close()
+
+
+def test_train_adapter_cli_refuses_an_unknown_task() -> None:
+    from typer.testing import CliRunner
+
+    from server.cli import app
+
+    result = CliRunner().invoke(app, ["train", "adapter", "vision"])
+    assert result.exit_code == 2 and "choose qa or robot" in result.stderr and "Traceback" not in result.output
