@@ -81,8 +81,7 @@ def robot_pairs(rows: Sequence[dict]) -> list[tuple[str, str]]:
     out = []
     for r in rows:
         text = r["output"].strip()
-        if text.startswith(_OPENING):
-            text = text[len(_OPENING):]
+        text = text.removeprefix(_OPENING)
         out.append((adapter_prompt(r["instruction"]), text))
     return out
 
