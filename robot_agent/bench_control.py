@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -71,6 +72,7 @@ def run_control_bench(organs: list[str] | None = None, setpoints: list[float] | 
     runner = SimRunner(settings, graph)
     motion = runner.motion
     motion.keep_samples = True
+    motion.cycle_wall_s = deque()  # the bench times every cycle of its run, not only the recent ones
     rmse: dict[str, dict[str, float]] = {}
     pooled: dict[str, list[float]] = {}
     max_err: dict[str, float] = {}

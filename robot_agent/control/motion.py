@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -41,6 +42,8 @@ from robot_agent.sim.world import SimWorld
 
 log = logging.getLogger(__name__)
 
+#: Cycle wall times kept for the timing figures: two minutes at 500 Hz (the longest single motion).
+CYCLE_TIMES_KEPT = 60_000
 #: Set-point clamps remembered between two reads of :attr:`MotionController.setpoint_clamps`.
 MAX_CLAMPS_KEPT = 100
 
@@ -181,7 +184,9 @@ class MotionController:
         self.clock = clock
         self.keep_samples = keep_samples
         self.samples: list[CycleSample] = []
-        self.cycle_wall_s: list[float] = []
+        #: Wall time of the recent cycles (for the real-time factor and jitter figures); bounded, because
+        #: a daemon runs cycles for months and a plain list grew by ~0.5 MB a scan.
+        self.cycle_wall_s: deque[float] = deque(maxlen=CYCLE_TIMES_KEPT)
         #: Guard set-point requests the controller clamped to its range ({"requested_n", "applied_n"}); the
         #: runner reports them with the step's result, so a clamp is never silent.
         self.setpoint_clamps: list[dict[str, float]] = []

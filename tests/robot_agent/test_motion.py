@@ -171,3 +171,13 @@ def test_retract_and_home_leave_the_patient() -> None:
     moves = [s for s in mc.samples if s.phase in ("home", "retract")]
     limit = mc.limiter.limits.max_tcp_speed_near_patient_m_s
     assert all(np.linalg.norm(s.tcp_velocity) <= limit for s in moves if s.in_contact)
+
+
+def test_cycle_timing_memory_is_bounded(scanned: tuple[MotionController, ScriptedGuard]) -> None:
+    """A daemon runs cycles for months: the per-cycle wall times it keeps for the timing figures stop
+    at a fixed count (the soak saw the agent grow with every scan when they were a plain list)."""
+    from robot_agent.control.motion import CYCLE_TIMES_KEPT
+
+    mc, _guard = scanned
+    assert 0 < len(mc.cycle_wall_s) <= CYCLE_TIMES_KEPT
+    assert mc.cycle_wall_s.maxlen == CYCLE_TIMES_KEPT
