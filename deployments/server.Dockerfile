@@ -44,6 +44,8 @@ COPY shared/ shared/
 COPY server/ server/
 COPY robot_agent/ robot_agent/
 COPY graphs/ graphs/
+# The project's request texts: the voice loop builds its domain language model from them (POST /voice/transcribe).
+COPY data/ data/
 RUN pip install --no-cache-dir .
 
 # Separate layers on purpose: the project layer changes often, torch and the model wheels rarely.
