@@ -250,7 +250,7 @@ def run_demo(port: int = 0) -> int:
             health = wait_healthy(client, proc)
             console.print(f"server up: {health}")
             console.print("[dim]Router: the trained hidden-state MLP. Planner: the trained LLMEG. QA: the base "
-                          "model (adapters next). Robot: the agent daemon on the MuJoCo cell.[/]")
+                          "model with its trained QA adapter. Robot: the agent daemon on the MuJoCo cell.[/]")
             plans = [(text, p) for kind, text in SAMPLES if (p := _show(console, client, kind, text))]
             scans = [(t, p) for t, p in plans if any(s["api"] == "execute_robot" for s in p["steps"])]
             if scans:
