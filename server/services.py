@@ -13,7 +13,7 @@ from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.live_commands import live_control_apis
-from server.planner.live_head import NONE, LiveCommandHead, LiveHeadCheckpoint
+from server.planner.live_head import NONE, LiveCommandHead, LiveHeadCheckpoint, safe_fallback
 from server.planner.live_head import SHIPPED as LIVE_HEAD_SHIPPED
 from server.planner.llmeg.checkpoint import CheckpointError, PlannerCheckpoint
 from server.planner.llmeg.features import build_features
@@ -152,8 +152,9 @@ class Services:
             decision = self.live_head.decision(text)
             live_api, leans_live = decision.api, decision.label != NONE
             if live_api is None and leans_live and self.planner.live is not None:
-                # Top class live but below the threshold: the noisy-channel detector decides, as before the head.
-                live_api = self.planner.live.detect(text)
+                # Top class live but below the threshold: the noisy-channel detector decides, as before the
+                # head, except that it may not turn the request into a probe-moving control on its own.
+                live_api = safe_fallback(decision, self.planner.live.detect(text))
             timings["live_check"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         route = self._serving(self.router.route(text))

@@ -122,3 +122,16 @@ class LiveCommandHead:
     def detect(self, text: str) -> str | None:
         """The live-control API when the top class is one held with ≥ the calibrated threshold, else None."""
         return self.decision(text).api
+
+
+def safe_fallback(decision: LiveDecision, detected: str | None) -> str | None:
+    """What the noisy-channel detector's pick may become when the head leaned live but below its
+    threshold. Errors may only fall on the safe side (pause, stop, press less): a head leaning to a
+    stop-direction control gets that control whatever the detector says, and a probe-moving control
+    (continue, increase_force) is taken only when head and detector agree. Measured on the understanding
+    bench before this rule: "Back off 2 newtons." became increase_force and "Abort!" a whole scan."""
+    if detected in STOP_DIRECTION:
+        return detected
+    if decision.label in STOP_DIRECTION:
+        return decision.label
+    return detected if detected is not None and detected == decision.label else None

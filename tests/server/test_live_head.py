@@ -151,3 +151,27 @@ def test_route_agrees_with_plan_on_a_live_command(services: Services) -> None:
     assert routed.intent.value == "robot" and routed.method == "hidden-state-mlp+live-head-mlp"
     assert abstaining.plan("that hurts").route.intent.value == "robot"
     assert abstaining.route("What does an enlarged spleen mean?").intent.value == "unsure"  # not a live command
+
+
+def test_the_fallback_errs_only_toward_stopping() -> None:
+    """Below the head's threshold the noisy-channel detector decides, but never toward a probe-moving
+    control the head did not lean to, and a head leaning to stop gets its stop."""
+    from server.planner.live_head import LiveDecision, safe_fallback
+
+    lean_less = LiveDecision(label="decrease_force", confidence=0.67, api=None)
+    assert safe_fallback(lean_less, "increase_force") == "decrease_force"  # "Back off 2 newtons."
+    assert safe_fallback(lean_less, None) == "decrease_force"
+    assert safe_fallback(LiveDecision("emergency_stop", 0.73, None), None) == "emergency_stop"  # "Abort!"
+    lean_more = LiveDecision(label="increase_force", confidence=0.54, api=None)
+    assert safe_fallback(lean_more, "increase_force") == "increase_force"  # both agree
+    assert safe_fallback(lean_more, "continue") is None  # a probe-moving pick the head did not make
+    assert safe_fallback(lean_more, None) is None
+    assert safe_fallback(lean_more, "interrupt") == "interrupt"  # the detector may always err safe
+    assert {"increase_force", "continue"}.isdisjoint(STOP_DIRECTION)
+
+
+@pytest.mark.parametrize(("text", "api"), [("Back off 2 newtons.", "decrease_force"), ("Abort!", "emergency_stop")])
+def test_uncertain_stop_requests_through_the_pipeline(services: Services, text: str, api: str) -> None:
+    """Found by `uspilot bench understanding`: these once became increase_force and a whole scan."""
+    result = services.plan(text)
+    assert [s.api for s in result.plan.steps] == [api] and result.route.intent == Intent.robot
