@@ -123,12 +123,21 @@ def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
 
 
 @pytest.fixture(scope="module")
-def page(stack: Stack) -> Iterator:  # type: ignore[type-arg]
+def playwright() -> Iterator:  # type: ignore[type-arg]
+    """One Playwright driver for the module: its sync API runs an event loop on this thread, so a second
+    ``sync_playwright()`` beside a live one is refused."""
     from playwright.sync_api import sync_playwright
 
+    with sync_playwright() as p:
+        yield p
+
+
+@pytest.fixture(scope="module")
+def page(stack: Stack, playwright) -> Iterator:  # type: ignore[no-untyped-def, type-arg]
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     console_lines: list[str] = []
-    with sync_playwright() as p, tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
+    p = playwright
+    with tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
         context = p.chromium.launch_persistent_context(profile, executable_path=chromium_path(), headless=True,
                                                        args=CHROMIUM_ARGS, viewport={"width": 1280, "height": 1100})
         pg = context.new_page()
@@ -282,12 +291,11 @@ def test_redis_down_is_shown_and_refuses_execution(page, stack: Stack) -> None: 
         shot(page, "6-redis-down")
 
 
-def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, tmp_path: Path) -> None:
+def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, playwright, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """The console's microphone in a real browser: Chromium's fake capture device plays a spoken
     "Hey Doctor, ..." (espeak-ng, made now); the page records it, the server transcribes it offline
     (POST /voice/transcribe) and the request box gets the command, which is then routed and planned."""
     import numpy as np
-    from playwright.sync_api import sync_playwright
 
     from server.voice.audio import SAMPLE_RATE, read_wav, write_wav
     from server.voice.tts import synthesize
@@ -298,10 +306,10 @@ def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, tmp_pat
     record_s = len(speech) / SAMPLE_RATE + 1.5
     fake_mic = ["--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
                 f"--use-file-for-fake-audio-capture={wav}"]
-    with sync_playwright() as p, tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
-        context = p.chromium.launch_persistent_context(profile, executable_path=chromium_path(), headless=True,
-                                                       args=CHROMIUM_ARGS + fake_mic, permissions=["microphone"],
-                                                       viewport={"width": 1280, "height": 1100})
+    with tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
+        context = playwright.chromium.launch_persistent_context(
+            profile, executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS + fake_mic,
+            permissions=["microphone"], viewport={"width": 1280, "height": 1100})
         try:
             pg = context.new_page()
             pg.set_default_timeout(STEP_S * 1000)
