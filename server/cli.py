@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 if TYPE_CHECKING:
+    from server.llm import LLMBackend
     from server.services import Services
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -308,21 +309,28 @@ def train_router_cmd(
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
 ) -> None:
     """Train the hidden-state MLP router; writes the checkpoint and a metrics JSON beside it."""
-    from server.llm import get_backend
     from server.router.hidden_state import SHIPPED
-    from server.settings import get_settings
-    from server.train.router import load_question_set, train_router
+    from server.train.router import train_router
 
-    try:
-        rows = load_question_set(data)
-    except FileNotFoundError as exc:
-        _fail(str(exc))
-    llm = get_backend(get_settings().llm)
+    rows, llm = _question_set_and_model(data)
     if not 0 < layer <= llm.num_layers:
         _fail(f"--layer must lie in 1..{llm.num_layers}")
     ckpt = train_router(llm, rows, layer=layer, seed=seed, epochs=epochs, eval_limit=eval_limit,
                         threshold=threshold, out=out or SHIPPED)
     _emit(ckpt.metrics)
+
+
+def _question_set_and_model(data: Path) -> tuple[list, LLMBackend]:
+    """The Question Set's rows (a missing file is a CLI error, before the model loads) and the backend."""
+    from server.llm import get_backend
+    from server.settings import get_settings
+    from server.train.router import load_question_set
+
+    try:
+        rows = load_question_set(data)
+    except FileNotFoundError as exc:
+        _fail(str(exc))
+    return rows, get_backend(get_settings().llm)
 
 
 @train_app.command("adapter")
@@ -367,17 +375,10 @@ def train_direct_router_cmd(
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
 ) -> None:
     """Train the direct fine-tune router baseline (LoRA, the LLM emits the class word); writes its metrics JSON."""
-    from server.llm import get_backend
     from server.router.direct_finetune import SHIPPED as DIRECT_SHIPPED
-    from server.settings import get_settings
     from server.train.direct_router import train_direct_router
-    from server.train.router import load_question_set
 
-    try:
-        rows = load_question_set(data)
-    except FileNotFoundError as exc:
-        _fail(str(exc))
-    llm = get_backend(get_settings().llm)
+    rows, llm = _question_set_and_model(data)
     model_dir = getattr(llm, "model_dir", None)
     if model_dir is None:
         _fail("the direct fine-tune needs a local model (the embedded or hf backend)")
