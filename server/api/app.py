@@ -107,6 +107,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.auth = auth
+    app.state.voice = voice.VoiceTranscriber(settings)  # cheap: the recogniser itself is built on first use
 
     @app.exception_handler(BatcherFullError)
     async def overloaded(_request: Request, exc: BatcherFullError) -> JSONResponse:

@@ -64,10 +64,7 @@ class VoiceTranscriber:
 
 
 def get_transcriber(request: Request) -> VoiceTranscriber:
-    state = request.app.state
-    if getattr(state, "voice", None) is None:
-        state.voice = VoiceTranscriber(state.settings)
-    return state.voice
+    return request.app.state.voice
 
 
 TranscriberDep = Annotated[VoiceTranscriber, Depends(get_transcriber)]
