@@ -181,6 +181,14 @@ def log_in(page, stack: Stack, token: str, robot: str = ROBOT) -> None:  # type:
     page.click("#login-form button[type=submit]")
 
 
+def plan_and_run(page, what: str) -> None:  # type: ignore[no-untyped-def]
+    """Type the scan command, wait for its plan, press run (the error cases check what follows)."""
+    page.fill("#request-text", COMMAND)
+    page.click("#send")
+    wait_js(page, "!document.getElementById('execute').disabled", what)
+    page.click("#execute")
+
+
 def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]
     log_in(page, stack, stack.token)
     page.wait_for_selector("#app:not([hidden])")
@@ -255,10 +263,7 @@ def test_errors_a_person_can_read(page, stack: Stack) -> None:  # type: ignore[n
     # A robot with no agent: the banner says offline, and running a plan on it says so too.
     log_in(page, stack, stack.token, robot="ghost-robot")
     wait_js(page, "document.getElementById('robot-status').textContent.includes('OFFLINE')", "robot offline banner")
-    page.fill("#request-text", COMMAND)
-    page.click("#send")
-    wait_js(page, "!document.getElementById('execute').disabled", "a plan to run")
-    page.click("#execute")
+    plan_and_run(page, "a plan to run")
     wait_js(page, "document.getElementById('error').textContent.startsWith('Robot offline')", "robot offline error")
     shot(page, "5-robot-offline")
     # An invalid request the server refuses (the live-control endpoint with a force step over its bound).
@@ -283,10 +288,7 @@ def test_redis_down_is_shown_and_refuses_execution(page, stack: Stack) -> None: 
         log_in(page, Stack(url=url, token=token, prefix="", agent_log=stack.agent_log), token)
         wait_js(page, "document.getElementById('redis-status').textContent === 'Redis DOWN'", "Redis DOWN banner")
         wait_js(page, "document.getElementById('robot-status').textContent.includes('Redis')", "robot link down")
-        page.fill("#request-text", COMMAND)
-        page.click("#send")
-        wait_js(page, "!document.getElementById('execute').disabled", "a plan made without Redis")
-        page.click("#execute")
+        plan_and_run(page, "a plan made without Redis")
         wait_js(page, "document.getElementById('error').textContent.startsWith('Redis is down')", "Redis down error")
         shot(page, "6-redis-down")
 
