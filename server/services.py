@@ -118,15 +118,20 @@ class Services:
         if route.adapter is None:
             return route
         if route.intent == Intent.robot:
-            used = getattr(self.planner, "decompose_adapter", "base")
+            used = self._decompose_adapter
         elif route.adapter == CLASS_ADAPTER["medical"]:
             used = self.qa.default_adapter
         else:
             used = route.adapter
         return route if used == route.adapter else route.model_copy(update={"adapter": used})
 
+    @property
+    def _decompose_adapter(self) -> str:
+        """The adapter the planner decomposes with (the prompted baseline has none: the base model)."""
+        return getattr(self.planner, "decompose_adapter", "base")
+
     def _live_route(self, route: RouteResult) -> RouteResult:
-        return RouteResult(intent=Intent.robot, scores=route.scores, adapter=getattr(self.planner, "decompose_adapter", "base"),
+        return RouteResult(intent=Intent.robot, scores=route.scores, adapter=self._decompose_adapter,
                            method=f"{route.method}+{self.live_head.method}")  # type: ignore[union-attr]
 
     def answer(self, text: str, adapter: str | None = None) -> Answer:
