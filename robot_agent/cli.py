@@ -44,7 +44,11 @@ def agent(
     redis_url: Annotated[str | None, typer.Option(help="Redis URL (settings: USPILOT_AGENT_DAEMON__REDIS_URL).")
                          ] = None,
     prefix: Annotated[str | None, typer.Option(help="Stream key prefix.")] = None,
-    reset_estop: Annotated[bool, typer.Option("--reset-estop", help="Clear a latched e-stop and exit.")] = False,
+    reset_estop: Annotated[bool, typer.Option(
+        "--reset-estop", help="Acknowledge a latched e-stop or protective stop (needs --operator) and exit.")] = False,
+    operator: Annotated[str | None, typer.Option(help="Who acknowledges the stop (written to the audit stream).")
+                        ] = None,
+    note: Annotated[str, typer.Option(help="Why it is safe to move again (audited with the reset).")] = "",
     log_level: Annotated[str, typer.Option()] = "INFO",
 ) -> None:
     """Run the robot agent daemon on the simulated cell: consume plans, execute, stream telemetry."""
@@ -53,7 +57,7 @@ def agent(
     import redis
     from pydantic import ValidationError
 
-    from robot_agent.daemon.agent import make_client, run_agent
+    from robot_agent.daemon.agent import run_agent
     from robot_agent.settings import AgentSettings
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -67,11 +71,16 @@ def agent(
         _fail(f"bad agent settings: {exc.errors(include_url=False)[0]['msg']}")
     settings = settings.model_copy(update={"daemon": daemon})
     if reset_estop:
+        from robot_agent.daemon.agent import reset_robot_latch
+        from robot_agent.daemon.latch import LatchResetError
+
         try:
-            cleared = make_client(daemon).delete(daemon.estop_key)
+            cleared = reset_robot_latch(daemon, operator=operator or "", note=note)
+        except LatchResetError as exc:
+            _fail(str(exc))
         except redis.RedisError as exc:
             _fail(f"cannot reach Redis at {daemon.redis_url}: {exc}", EXIT_UNAVAILABLE)
-        typer.echo("e-stop latch cleared" if cleared else "no e-stop latch was set")
+        typer.echo(f"stop latch cleared by {operator}: {cleared}" if cleared else "no stop latch was set")
         return
     from robot_agent.reports import RedisReportSink
     from robot_agent.runner import SimRunner

@@ -102,6 +102,14 @@ class SimRunner:
         except ProtectiveStop as exc:  # the retract itself tripped a limit: it has already retracted
             log.error("protective stop during safe stop: %s", exc.reason)
 
+    @property
+    def protective_stop(self) -> str | None:
+        """The limiter's latched trip (the agent then latches the robot until an operator resets it)."""
+        return self.motion.limiter.tripped
+
+    def reset_protective_stop(self) -> None:
+        self.motion.limiter.reset()
+
     # ------------------------------------------------------------------ direct use (sim CLI, benches)
     def begin_exam(self, plan_id: str) -> None:
         if self.state.plan_id != plan_id:

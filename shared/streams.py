@@ -118,6 +118,12 @@ class StreamNames:
         """The agent's record of completed steps (a Redis hash keyed by idempotency key and step)."""
         return self._key("done")
 
+    @property
+    def latch(self) -> str:
+        """The robot's stop latch (a string key, shared/latch.py): set by an e-stop or a protective stop,
+        cleared only by an operator's audited reset; while it exists the agent refuses every command."""
+        return self._key("estop")
+
     def reports(self, department: str) -> str:
         """Examination reports (ReportEnvelope) for one hospital department; shared by all robots."""
         return f"{self.prefix}:reports:{_check_id('department', department)}"
@@ -126,7 +132,7 @@ class StreamNames:
         """Every per-robot key of this robot, e.g. to trim or delete them together."""
         return (
             self.commands, self.control, self.emergency, self.events, self.telemetry, self.heartbeat,
-            self.server_heartbeat, self.audit, self.frames, self.done,
+            self.server_heartbeat, self.audit, self.frames, self.done, self.latch,
         )
 
 

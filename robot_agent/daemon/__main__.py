@@ -13,8 +13,9 @@ import sys
 
 import redis
 
-from robot_agent.daemon.agent import make_client, run_agent
+from robot_agent.daemon.agent import reset_robot_latch, run_agent
 from robot_agent.daemon.config import DaemonConfig
+from robot_agent.daemon.latch import LatchResetError
 from robot_agent.daemon.protocol import StepRunner
 
 
@@ -36,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robot-id")
     parser.add_argument("--consumer")
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--operator", help="reset-estop: who acknowledges the stop (audited)")
+    parser.add_argument("--note", default="", help="reset-estop: why it is safe to move again (audited)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     data = DaemonConfig.model_validate_json(args.config_json).model_dump() if args.config_json else {}
@@ -45,13 +48,15 @@ def main(argv: list[str] | None = None) -> int:
             data[field] = value
     config = DaemonConfig.model_validate(data)
     if args.action == "reset-estop":
-        client = make_client(config)
         try:
-            cleared = client.delete(config.estop_key)
+            cleared = reset_robot_latch(config, operator=args.operator or "", note=args.note)
+        except LatchResetError as exc:
+            print(f"reset-estop: {exc}", file=sys.stderr)
+            return 2
         except redis.RedisError as exc:
             print(f"cannot reach redis: {exc}", file=sys.stderr)
             return 1
-        print("e-stop latch cleared" if cleared else "no e-stop latch was set")
+        print(f"stop latch cleared by {args.operator}: {cleared}" if cleared else "no stop latch was set")
         return 0
     if not args.runner:
         parser.error("run needs --runner module:callable")

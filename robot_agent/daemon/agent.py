@@ -10,9 +10,11 @@ So after a crash, a step is in the done hash iff it completed; the pending entry
 finished; and the agent reports the first not-done step ``interrupted`` and the rest ``skipped`` instead of
 resuming (DESIGN invariant 3: an interrupted plan is stopped safely, not resumed blindly).
 
-E-stop latch: an ``estop`` ends the current plan and is persisted at ``{prefix}:{robot_id}:estop`` so a
-crash-restart does not clear it. Until :meth:`Agent.reset_estop` (or ``python -m robot_agent.daemon
-reset-estop``) deletes it, every command is rejected without moving. ``continue`` never clears an e-stop.
+Stop latch (robot_agent/daemon/latch.py): an ``estop`` ends the current plan, and so does a protective
+stop of the runner's own limiter; either is persisted at ``{prefix}:{robot_id}:estop`` so a crash-restart
+does not clear it. Until a named operator clears it (:meth:`Agent.reset_estop`, ``uspilot agent
+--reset-estop --operator NAME``, audited), every command is rejected without moving. ``continue`` never
+clears it, and neither does a new plan.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ from robot_agent.daemon.config import DaemonConfig
 from robot_agent.daemon.consumer import CommandConsumer
 from robot_agent.daemon.control_inbox import ControlGuard, ControlInbox
 from robot_agent.daemon.heartbeat import HeartbeatThread
-from robot_agent.daemon.protocol import StepContext, StepOutcome, StepRunner
+from robot_agent.daemon.latch import LatchKind, describe_latch, reset_latch, set_latch
+from robot_agent.daemon.protocol import StepContext, StepOutcome, StepRunner, reset_runner_trip, runner_trip
 from robot_agent.daemon.publisher import EventPublisher, FramePublisher, LinkState, TelemetryPublisher
 from robot_agent.daemon.server_watch import ServerWatch
 from robot_agent.daemon.steps_store import DoneStore, outcome_field, step_field
@@ -119,6 +122,13 @@ def make_client(config: DaemonConfig) -> redis.Redis:
     )
 
 
+def reset_robot_latch(config: DaemonConfig, *, operator: str, note: str = "") -> dict[str, Any] | None:
+    """Acknowledge a robot's stop latch from outside its agent (the CLIs); the running agent sees the key
+    gone on its next idle loop or command. Raises LatchResetError without an operator, RedisError offline."""
+    return reset_latch(make_client(config), config.estop_key, config.names.audit, operator=operator, note=note,
+                       audit_maxlen=config.maxlen.audit)
+
+
 def _json_safe(result: dict[str, Any]) -> dict[str, Any]:
     try:
         return json.loads(json.dumps(result, allow_nan=False))
@@ -158,6 +168,7 @@ class Agent:
         self.backoff = Backoff(config.reconnect_initial_s, config.reconnect_max_s, self._stop.wait)
         self._busy = False
         self._stopped_for_outage = False
+        self._latch_kind: LatchKind = "estop"  # what latched the guard, for refusals and the persisted record
         self.r = make_client(config)
         self._accept_sha = ""  # loaded in _setup (again after every reconnect: Redis may have restarted)
         self._wire(self.r)
@@ -179,7 +190,7 @@ class Agent:
             min_interval_s=cfg.frame_min_interval_s, link=self.link,
         )
         self.consumer = CommandConsumer(client, stream=names.commands, group=cfg.group, consumer=cfg.consumer)
-        self.done = DoneStore(client, names.done)
+        self.done = DoneStore(client, names.done, retention_s=cfg.done_retention_s)
         self.inbox = ControlInbox(
             client, stream=names.control, robot_id=cfg.robot_id, count=cfg.control_read_count,
             on_malformed=self._control_malformed, emergency_stream=names.emergency,
@@ -219,11 +230,11 @@ class Agent:
             self.inbox.start_at_latest()
         stored = self.r.get(self.config.estop_key)
         if stored is not None:
-            self.guard.latch_estop(f"latched before start: {stored.decode(errors='replace')}")
+            self._latch_from_record(stored, "latched before start: ")
         elif self.guard.estopped:
             # Redis came back without the latch (restarted without persistence): the agent's memory wins,
-            # an outage must never be what clears an e-stop.
-            self.r.set(self.config.estop_key, json.dumps({"reason": self.guard.estop_reason}))
+            # an outage must never be what clears a stop.
+            set_latch(self.r, self.config.estop_key, self._latch_kind, self.guard.estop_reason)
         self._stopped_for_outage = False
         self.recover(recovery_detail)
 
@@ -303,24 +314,56 @@ class Agent:
         entries = self.consumer.read_new(self.config.block_ms if block_ms is None else block_ms)
         if not entries:
             self.guard.poll()  # an e-stop sent while idle latches at once (and _execute polls before moving)
+            if self.guard.estopped and not self.r.exists(self.config.estop_key):
+                self._latch_cleared_outside()  # so the heartbeat says "idle" as soon as a person reset it
         for entry_id, fields in entries:
             self.handle_entry(entry_id, fields)
         if self.link.lost:
             raise LinkLost(self.link.reason)
         return len(entries)
 
-    # ------------------------------------------------------------------ e-stop latch
+    # ------------------------------------------------------------------ stop latch
     def _persist_estop(self, env: Any) -> None:
+        self._latch_kind = "estop"
         try:
-            self.r.set(self.config.estop_key, json.dumps({"reason": env.reason, "command_id": env.command_id}))
+            set_latch(self.r, self.config.estop_key, "estop", env.reason or "estop", command_id=env.command_id)
         except redis.RedisError as exc:
             self.link.mark_lost(f"e-stop latch write failed: {exc}")
 
-    def reset_estop(self, reason: str = "operator reset") -> None:
-        """Clear the e-stop latch (the only way besides deleting the key by hand); audited."""
-        self.r.delete(self.config.estop_key)
+    def _persist_protective_stop(self, reason: str) -> None:
+        """Persist a limiter trip before the plan's outcome is written: a crash in between still refuses."""
+        try:
+            set_latch(self.r, self.config.estop_key, "protective_stop", reason)
+        except redis.RedisError as exc:
+            self.link.mark_lost(f"protective-stop latch write failed: {exc}")
+
+    def _latch_trip(self, trip: str) -> None:
+        self._latch_kind = "protective_stop"
+        self.guard.latch_estop(f"protective stop: {trip}")
+
+    def _latch_from_record(self, raw: bytes | str | None, prefix: str = "") -> None:
+        description = describe_latch(raw) or "stop latch set in Redis"
+        self._latch_kind = "protective_stop" if description.startswith("protective stop") else "estop"
+        self.guard.latch_estop(prefix + description)
+
+    def _latch_cleared_outside(self) -> None:
+        """The key is gone: a person reset it (the reset itself wrote the audit entry)."""
+        log.warning("stop latch cleared by an operator reset")
         self.guard.clear_estop()
-        self.events.audit("estop_reset", reason=reason)
+        reset_runner_trip(self.runner)
+        self._latch_kind = "estop"
+
+    def reset_estop(self, note: str = "", *, operator: str) -> dict[str, Any] | None:
+        """Clear the stop latch as ``operator`` (audited with the record cleared); returns that record."""
+        cleared = reset_latch(self.r, self.config.estop_key, self.names.audit, operator=operator, note=note,
+                              audit_maxlen=self.config.maxlen.audit)
+        self._latch_cleared_outside()
+        return cleared
+
+    def _refusal_while_latched(self) -> str:
+        kind = "protective stop" if self._latch_kind == "protective_stop" else "e-stop"
+        return (f"{kind} latched ({self.guard.estop_reason}); a person must acknowledge it "
+                "(uspilot agent --reset-estop --operator NAME) before motion")
 
     # ------------------------------------------------------------------ entries
     def _decode_command(self, fields: dict[bytes, bytes], *, check_age: bool = True) -> CommandEnvelope:
@@ -368,12 +411,13 @@ class Agent:
         pipe.execute()
         return "rejected"
 
-    def _finish(self, entry_id: str, key: str, outcome: dict[str, Any], events: list[StepEventEnvelope]) -> None:
+    def _finish(self, entry_id: str, key: str, n_steps: int, outcome: dict[str, Any],
+                events: list[StepEventEnvelope]) -> None:
         """Final events, the outcome record and the XACK in one MULTI: acknowledged iff recorded."""
         pipe = self.r.pipeline(transaction=True)
         if events:
             self.events.publish(*events, pipe=pipe)
-        self.done.record_outcome(key, outcome, pipe=pipe)
+        self.done.record_outcome(key, outcome, n_steps, pipe=pipe)
         self.consumer.ack(entry_id, pipe=pipe)
         pipe.execute()
 
@@ -386,6 +430,10 @@ class Agent:
         # and the audit entry. Doing the check and the publish server-side saves a round trip per command.
         # (EVALSHA directly, not a redis-py Script object: in a pipeline that costs a SCRIPT EXISTS round
         # trip every time.)
+        pending_trip = None if self.guard.estopped else runner_trip(self.runner)
+        if pending_trip is not None:  # tripped outside a plan step (a safe stop's retract): latch it now
+            self._persist_protective_stop(pending_trip)
+            self._latch_trip(pending_trip)
         was_latched = self.guard.estopped
         accepted = [ev(plan.plan_id, key, i, c.api, "accepted") for i, c in enumerate(steps)]
         keys = [self.names.done, self.config.estop_key, self.names.events, self.names.audit]
@@ -406,11 +454,9 @@ class Agent:
                 self._accept_sha = self.r.script_load(_ACCEPT_LUA)
         previous, done_before = self.done.parse_lookup(lookup_reply)
         if was_latched and not latched:
-            # The latch key was deleted since we latched: reset from outside (``reset-estop`` CLI).
-            log.warning("e-stop latch cleared externally")
-            self.guard.clear_estop()
+            self._latch_cleared_outside()  # the key was deleted since we latched: an operator reset
         elif latched and not self.guard.estopped:
-            self.guard.latch_estop("e-stop latch set in Redis")  # the key is authoritative either way
+            self._latch_from_record(self.r.get(self.config.estop_key))  # the key is authoritative either way
         self.guard.apply_reply(control_reply)  # after the above, so an e-stop in this very poll re-latches
         if previous is not None:
             # Duplicate delivery (a server retry, a redelivery): acknowledge, report, never re-execute.
@@ -429,7 +475,7 @@ class Agent:
         if self.guard.estopped and not published:
             # Refused before anything was accepted. No outcome is recorded: the command never ran, so the
             # same idempotency key may run after a reset (it is not "already done").
-            why = f"e-stop latched ({self.guard.estop_reason}); reset required before motion"
+            why = self._refusal_while_latched()
             tx = self.r.pipeline(transaction=True)
             self.events.publish(*(ev(plan.plan_id, key, i, c.api, "rejected", why) for i, c in enumerate(steps)),
                                 pipe=tx)
@@ -498,7 +544,7 @@ class Agent:
             stop_reason = "e-stop" if self.guard.estopped else f"step {i} {out.status}"
             return self._end_plan(entry_id, env, i, out.status, out.detail, results, stop_reason=stop_reason,
                                   result=_json_safe(out.result))
-        self._finish(entry_id, key, {"status": "completed", "steps": len(steps)}, [])
+        self._finish(entry_id, key, len(steps), {"status": "completed", "steps": len(steps)}, [])
         return "completed"
 
     def _end_plan(
@@ -517,12 +563,17 @@ class Agent:
         between steps); every later step is skipped, the arm is stopped, the outcome recorded."""
         plan, key, ev = env.plan, env.idempotency_key, self.events.event
         self._safe_stop(stop_reason)
+        trip = None if self.guard.estopped else runner_trip(self.runner)
+        if trip is not None:
+            self._persist_protective_stop(trip)
         events = [ev(plan.plan_id, key, at, plan.steps[at].api, status, detail, result)]  # type: ignore[arg-type]
         events += [ev(plan.plan_id, key, j, plan.steps[j].api, "skipped", f"not run: {stop_reason}")
                    for j in range(at + 1, len(plan.steps))]
         plan_status = "estop" if self.guard.estopped else status
-        self._finish(entry_id, key, {"status": plan_status, "at_step": at, "detail": detail,
-                                     "completed": sorted(results)}, events)
+        self._finish(entry_id, key, len(plan.steps), {"status": plan_status, "at_step": at, "detail": detail,
+                                                      "completed": sorted(results)}, events)
+        if trip is not None:  # after the outcome: the plan failed (a protective stop), later plans are refused
+            self._latch_trip(trip)
         return plan_status
 
     def _wait_while_held(self) -> None:
@@ -561,14 +612,14 @@ class Agent:
         done = self.done.done_steps(key, len(plan.steps))
         first = next((i for i in range(len(plan.steps)) if i not in done), None)
         if first is None:  # every step completed; only the outcome record was missing
-            self._finish(entry_id, key, {"status": "completed", "steps": len(plan.steps)}, [])
+            self._finish(entry_id, key, len(plan.steps), {"status": "completed", "steps": len(plan.steps)}, [])
             return "completed"
         self._safe_stop(detail)
         events = [ev(plan.plan_id, key, first, plan.steps[first].api, "interrupted", detail)]
         events += [ev(plan.plan_id, key, j, plan.steps[j].api, "skipped", f"not run: {detail}")
                    for j in range(first + 1, len(plan.steps))]
-        self._finish(entry_id, key, {"status": "interrupted", "at_step": first, "detail": detail,
-                                     "completed": sorted(done)}, events)
+        self._finish(entry_id, key, len(plan.steps), {"status": "interrupted", "at_step": first, "detail": detail,
+                                                      "completed": sorted(done)}, events)
         return "interrupted"
 
     def _control_malformed(self, entry_id: str, fields: dict[bytes, bytes], error: str) -> None:

@@ -71,6 +71,10 @@ class DaemonConfig(BaseModel):
     #: was down must not move the arm an hour later (the patient may have gone). None disables the check;
     #: it assumes server and robot PC clocks are NTP-synchronised to well within this margin.
     max_command_age_s: float | None = Field(default=600.0, gt=0)
+    #: Finished plans' step records are forgotten after this long (the ``done`` hash would otherwise grow
+    #: by a few KB every scan for the daemon's life). The server's sessions live as long by default
+    #: (execution.session_ttl_s), so a session's outcome stays readable. None keeps them for ever.
+    done_retention_s: float | None = Field(default=7 * 24 * 3600.0, gt=0)
     #: How long a held plan (interrupt between steps) waits between control polls.
     hold_poll_s: float = Field(default=0.002, gt=0)
 
@@ -79,6 +83,10 @@ class DaemonConfig(BaseModel):
         StreamNames(robot_id=self.robot_id, prefix=self.stream_prefix)  # raises on ids Redis keys can't carry
         if self.reconnect_max_s < self.reconnect_initial_s:
             raise ValueError("reconnect_max_s must be >= reconnect_initial_s")
+        if self.done_retention_s is not None and (self.max_command_age_s is None
+                                                  or self.done_retention_s < self.max_command_age_s):
+            # A redelivered command whose record was forgotten must be refused as stale, never run again.
+            raise ValueError("done_retention_s must be None or at least max_command_age_s (and that must be set)")
         return self
 
     @property
@@ -87,8 +95,5 @@ class DaemonConfig(BaseModel):
 
     @property
     def estop_key(self) -> str:
-        """Where the e-stop latch persists, so a crash-restart does not silently clear an e-stop.
-
-        Not a stream, so not in StreamNames; derived the same way (``{prefix}:{robot_id}:estop``).
-        """
-        return f"{self.stream_prefix}:{self.robot_id}:estop"
+        """Where the stop latch persists (e-stop or protective stop), so a crash-restart does not clear it."""
+        return self.names.latch

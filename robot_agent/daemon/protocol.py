@@ -77,3 +77,30 @@ class StepRunner(Protocol):
         """Stop motion, retract the probe, hold. Called after an e-stop, a lost Redis link, a failed or
         interrupted step, and at start when a plan was cut short by a crash. Must be idempotent."""
         ...
+
+
+class TrippableRunner(StepRunner, Protocol):
+    """A runner with its own independent limiter (the sim cell's :class:`~robot_agent.control.limits.
+    SafetyLimiter`). The agent reads ``protective_stop`` after every step: a trip latches the robot's stop
+    latch (robot_agent/daemon/latch.py) until a person acknowledges it, and only that acknowledgement calls
+    ``reset_protective_stop``. Runners without a limiter of their own need neither."""
+
+    @property
+    def protective_stop(self) -> str | None:
+        """The latched trip's reason, or None."""
+        ...
+
+    def reset_protective_stop(self) -> None:
+        """Clear the limiter's latch (called only after an audited operator reset)."""
+        ...
+
+
+def runner_trip(runner: StepRunner) -> str | None:
+    """The runner's latched protective stop, if it has a limiter and it tripped."""
+    return getattr(runner, "protective_stop", None)
+
+
+def reset_runner_trip(runner: StepRunner) -> None:
+    reset = getattr(runner, "reset_protective_stop", None)
+    if reset is not None:
+        reset()

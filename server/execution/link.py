@@ -22,6 +22,7 @@ import redis.asyncio as aioredis
 from server.settings import ExecutionSettings
 from shared.api_graph import ApiGraph
 from shared.errors import EnvelopeError
+from shared.latch import describe_latch
 from shared.plan import Plan, ensure_valid
 from shared.streams import (
     CommandEnvelope,
@@ -107,10 +108,11 @@ class RobotLink:
         ensure_valid(plan, self.graph)
         names = self.names(robot_id)
         await self.require_online(names)
-        latch = await self.redis.get(f"{names.prefix}:{names.robot_id}:estop")
+        latch = await self.redis.get(names.latch)
         if latch is not None:
-            raise RobotLatchedError(f"robot {names.robot_id} has a latched e-stop ({latch.decode(errors='replace')}); "
-                                    "a person must reset it (uspilot agent --reset-estop) before it moves again")
+            raise RobotLatchedError(f"robot {names.robot_id} is latched ({describe_latch(latch)}); a person at the robot "
+                                    "must acknowledge it (uspilot agent --reset-estop --operator NAME) before it "
+                                    "moves again")
         session = Session(session_id=uuid4().hex, robot_id=names.robot_id, plan_id=plan.plan_id,
                           idempotency_key=f"{plan.plan_id}:{uuid4().hex[:8]}", created_at=time.time(), plan=plan)
         env = CommandEnvelope(robot_id=names.robot_id, idempotency_key=session.idempotency_key, plan=plan)

@@ -13,6 +13,7 @@ from typing import Any
 
 from server.execution.link import RobotLink, Session
 from shared.errors import EnvelopeError
+from shared.latch import describe_latch
 from shared.streams import FrameEnvelope, ReportEnvelope, decode_entry
 
 #: Entries read per XREVRANGE page, and the most looked at, when searching for a session's latest frame.
@@ -110,8 +111,8 @@ async def robot_status(link: RobotLink, robot_id: str | None) -> dict[str, Any]:
     """Online (a heartbeat within the limit), the heartbeat's age, and the e-stop latch, for the banner."""
     names = link.names(robot_id)
     age = await link.heartbeat_age_s(names)
-    latch = await link.redis.get(f"{names.prefix}:{names.robot_id}:estop")
+    latch = await link.redis.get(names.latch)
     return {"robot_id": names.robot_id, "online": age is not None and age <= link.settings.heartbeat_max_age_s,
             "heartbeat_age_s": None if age is None else round(age, 2),
             "estop_latched": latch is not None,
-            "estop_reason": latch.decode(errors="replace") if latch is not None else None}
+            "estop_reason": describe_latch(latch) if latch is not None else None}

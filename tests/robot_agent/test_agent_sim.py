@@ -95,7 +95,7 @@ def test_an_estop_on_the_control_stream_halts_the_sweep_and_skips_the_rest(
         send_control(redis_client, names, "estop")
         outcome = wait_for(lambda: _outcome(redis_client, names, "exam-2"), timeout=60, what="plan outcome")
         assert agent.guard.estopped
-        agent.reset_estop("test over")
+        agent.reset_estop("test over", operator="tester")
     assert outcome["status"] == "estop"
     by_step = {e.step_index: e.status for e in events(redis_client, names, "exam-2") if e.status != "started"
                and e.status != "accepted"}

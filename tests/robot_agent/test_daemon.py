@@ -255,7 +255,7 @@ def test_estop_aborts_skips_the_rest_and_latches(
         wait_for(lambda: _pending(redis_client, stream_names) == 0, what="refusal acked")
         assert not any("after" in line for line in runner.log)
         assert redis_client.exists(cfg.estop_key)
-        agent.reset_estop("test")
+        agent.reset_estop("test", operator="tester")
         assert not redis_client.exists(cfg.estop_key)
         # The refused key was never "done": re-sent after the reset, it runs.
         send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "after")
@@ -275,10 +275,15 @@ def test_reset_estop_cli_clears_the_latch_of_a_running_agent(
         wait_for(lambda: agent.guard.estopped, what="latched")
         proc = subprocess.run(
             [sys.executable, "-m", "robot_agent.daemon", "reset-estop", "--redis-url", redis_url,
-             "--prefix", stream_names.prefix, "--robot-id", stream_names.robot_id],
+             "--prefix", stream_names.prefix, "--robot-id", stream_names.robot_id, "--operator", "Dr Ada",
+             "--note", "patient repositioned"],
             check=False, capture_output=True, text=True, timeout=60,
         )
-        assert proc.returncode == 0 and "cleared" in proc.stdout, proc.stdout + proc.stderr
+        assert proc.returncode == 0 and "cleared by Dr Ada" in proc.stdout, proc.stdout + proc.stderr
+        resets = [f for _id, f in redis_client.xrange(stream_names.audit) if f[b"verdict"] == b"latch_reset"]
+        assert len(resets) == 1 and resets[0][b"operator"] == b"Dr Ada"
+        assert resets[0][b"note"] == b"patient repositioned" and b'"kind": "estop"' in resets[0][b"latch"]
+        wait_for(lambda: not agent.guard.estopped, what="the idle agent sees the reset")
         send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "go")
         wait_for(lambda: _outcome(redis_client, stream_names, "go"), what="runs after CLI reset")
     assert runner.log == ["start go:0", "end go:0"]

@@ -99,7 +99,7 @@ def test_stream_names_derive_from_one_robot_id() -> None:
     assert names.reports("hepatology") == "uspilot:reports:hepatology"
     with pytest.raises(ValueError, match="department"):
         names.reports("a:b")
-    assert len(set(names.all())) == 10
+    assert len(set(names.all())) == 11
     assert StreamNames.for_robot("cell-1", prefix="lab").commands == "lab:cell-1:commands"
 
 
