@@ -63,9 +63,23 @@ class SafetyLimiter:
         """Start watching (at the start of each motion loop): the watchdog counts from now."""
         self._last = self.clock()
 
-    def kick(self) -> None:
-        """Restart the watchdog without a cycle (after sim-only work such as rendering a frame)."""
-        self._last = self.clock()
+    def excuse(self, work_s: float, what: str) -> None:
+        """Credit ``work_s`` of sim-only work between two cycles (forming an imaging frame), during which the
+        simulated physics stood still as well, so it is not a control-loop stall.
+
+        Only the work's own duration is credited, never the time before it, and work that itself ran past
+        the watchdog's timeout trips it like a missing cycle: a process paused (SIGSTOP, a swap storm) in the
+        middle of the work must not slip past the watchdog (it did, once in five paused runs, while this
+        call restarted the watchdog from "now").
+        """
+        if self._last is None:
+            return
+        if work_s * 1000.0 > self.limits.watchdog_timeout_ms:
+            reason = f"watchdog: {what} held the control loop for {work_s * 1000.0:.0f} ms"
+            if self.tripped is None:
+                self.tripped = reason
+            raise ProtectiveStop(reason)
+        self._last += work_s
 
     def disarm(self) -> None:
         self._last = None

@@ -503,8 +503,9 @@ class MotionController:
                 held = self._decide(self._cycle(self._ik_track(p, R), "scan"))
                 k += 1
                 if self.on_frame is not None and k % frame_every == 0:
+                    t_frame = self.clock()
                     self.on_frame(self.world, self.world.time)
-                    self.limiter.kick()
+                    self.limiter.excuse(self.clock() - t_frame, "the imaging frame")
                 if s >= path.length - 1e-9 and v <= 1e-6 and not held:
                     self._scan_frame = (point, normal, probe_x)
                     return

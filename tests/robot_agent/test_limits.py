@@ -75,3 +75,30 @@ def test_watchdog_and_latch() -> None:
     lim.reset()
     lim.arm()
     lim.check(sample(), np.zeros(6), 1.0)
+
+
+def test_sim_only_work_is_credited_only_for_its_own_duration() -> None:
+    """Frame work between cycles is excused for as long as it took, not from its start to "now"."""
+    lim, clock = limiter(watchdog_timeout_ms=50.0)
+    clock.t = 0.03  # 30 ms of nothing, then 40 ms of frame work
+    clock.t += 0.04
+    lim.excuse(0.04, "the imaging frame")
+    lim.check(sample(), np.zeros(6), 1.0)  # 70 ms since the last cycle, 40 of them excused: 30 ms < 50
+    clock.t += 0.03
+    lim.excuse(0.0, "the imaging frame")
+    clock.t += 0.03  # 60 ms with nothing excused
+    with pytest.raises(ProtectiveStop, match="no control cycle"):
+        lim.check(sample(), np.zeros(6), 1.0)
+
+
+def test_sim_only_work_that_stalls_trips_the_watchdog_at_once_and_latches() -> None:
+    """A process paused inside the frame hook (SIGSTOP) must not slip past the watchdog."""
+    lim, clock = limiter(watchdog_timeout_ms=50.0)
+    clock.t = 1.3
+    with pytest.raises(ProtectiveStop, match="imaging frame held the control loop for 1300 ms"):
+        lim.excuse(1.3, "the imaging frame")
+    assert lim.tripped is not None
+    with pytest.raises(ProtectiveStop, match="latched"):
+        lim.check(sample(), np.zeros(6), 1.0)
+    lim.disarm()
+    lim.excuse(5.0, "the imaging frame")  # disarmed (no motion running): nothing to watch

@@ -181,3 +181,25 @@ def test_cycle_timing_memory_is_bounded(scanned: tuple[MotionController, Scripte
     mc, _guard = scanned
     assert 0 < len(mc.cycle_wall_s) <= CYCLE_TIMES_KEPT
     assert mc.cycle_wall_s.maxlen == CYCLE_TIMES_KEPT
+
+
+def test_a_stall_inside_the_frame_hook_trips_the_watchdog_and_retracts() -> None:
+    """The sweep excuses the imaging frame's own work, but a frame that stalls past the watchdog's
+    timeout (the process paused mid-frame) is a protective stop, as a missing cycle would be."""
+    import time
+
+    guard = ScriptedGuard(setpoint_n=5.0)
+    mc, points, normals = controller(guard, watchdog_timeout_ms=1000.0)
+    calls = []
+
+    def stalling_frame(_world: SimWorld, t: float) -> None:
+        calls.append(t)
+        if len(calls) == 3:
+            time.sleep(1.5)
+
+    mc.on_frame = stalling_frame
+    mc.approach(points[0], normals[0])
+    with pytest.raises(ProtectiveStop, match="imaging frame held the control loop"):
+        mc.scan(points, normals, SCAN_SPEED)
+    assert len(calls) == 3  # tripped right after the stalled frame
+    assert not mc.world.in_contact() and mc.world.distance_to_skin() > 0.02
