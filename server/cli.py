@@ -339,26 +339,37 @@ def train_adapter_cmd(
     steps: Annotated[int | None, typer.Option(min=1, help="Optimiser steps (default: qa 80, robot 60, "
                                                        "~10 min each on a loaded 2-core CPU).")] = None,
     batch_size: Annotated[int, typer.Option(min=1)] = 8,
-    lr: Annotated[float, typer.Option(min=0.0)] = 1e-2,
+    lr: Annotated[float | None, typer.Option(min=0.0, help="Learning rate (default: adapter 1e-2, lora 2e-3).")
+                  ] = None,
     seed: Annotated[int, typer.Option()] = 0,
     max_tokens: Annotated[int, typer.Option(min=16, help="Prompt + target tokens kept per example.")] = 160,
     data: Annotated[Path | None, typer.Option(help="JSONL data (default: the project's set for TASK).")] = None,
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+    kind: Annotated[str, typer.Option(help='"adapter" (LLaMA-Adapter) or "lora" (the same-size peft LoRA '
+                                           'baseline, rank 3 on q/v of the top 24 layers, on its own model copy).'
+                                      )] = "adapter",
 ) -> None:
-    """Train a LLaMA-Adapter (prompts + zero-init gates in the top 24 layers); writes the .pt and a metrics JSON."""
+    """Train a LLaMA-Adapter (prompts + zero-init gates in the top 24 layers), or with --kind lora its LoRA
+    baseline (same data, steps and schedule); writes the .pt and a metrics JSON."""
     from server.llm import get_backend
+    from server.llm.adapters.lora import LORA_LR
     from server.llm.hf_causal import HFCausalLM
     from server.settings import get_settings
-    from server.train.adapter import DEFAULT_STEPS, AdapterTrainConfig, train_adapter
+    from server.train.adapter import DEFAULT_STEPS, AdapterTrainConfig, train_adapter, train_lora
 
     if task not in ("qa", "robot"):
         _fail(f"unknown adapter {task!r}: choose qa or robot")
+    if kind not in ("adapter", "lora"):
+        _fail(f"unknown kind {kind!r}: choose adapter or lora")
     llm = get_backend(get_settings().llm)
     if not isinstance(llm, HFCausalLM):
         _fail("adapters train on an in-process model (USPILOT_LLM__BACKEND=embedded or hf)")
-    cfg = AdapterTrainConfig(steps=steps or DEFAULT_STEPS[task], batch_size=batch_size, lr=lr, seed=seed, max_tokens=max_tokens)
+    default_lr = LORA_LR if kind == "lora" else 1e-2
+    cfg = AdapterTrainConfig(steps=steps or DEFAULT_STEPS[task], batch_size=batch_size, lr=default_lr if lr is None else lr,
+                             seed=seed, max_tokens=max_tokens)
+    train = train_lora if kind == "lora" else train_adapter
     try:
-        metrics = train_adapter(llm, task, cfg=cfg, data=data, out=out)
+        metrics = train(llm, task, cfg=cfg, data=data, out=out)
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
     _emit({k: v for k, v in metrics.items() if k != "loss_curve"})

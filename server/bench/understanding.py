@@ -6,8 +6,9 @@ Three sections, each selectable (``sections``):
   the zero-shot prompted baseline, the ``semantic-router`` library and the direct fine-tune (LoRA);
 * ``success`` — the success-rate table (``understanding_success``): the full pipeline
   (``Services.plan``) on the Instruction Set's test requests by group;
-* ``qa`` — answer quality on held-out ultrasound questions (``understanding_qa``) for every QA method
-  the backend has (the base model now; QA adapters by name once ``llm.adapters`` lists them).
+* ``qa`` — answer quality on held-out ultrasound questions (``understanding_qa``) for every QA method:
+  the base model, the loaded QA adapters (``llm.adapters``) and the same-size peft LoRA baseline
+  (``qa-lora``, on its own model copy: :func:`qa_baselines`).
 
 ``limit`` makes a quick run: that many rows per router class, per success group and QA questions.
 """
@@ -22,6 +23,7 @@ from typing import Any
 from server.bench.understanding_qa import heldout, load_qa, run_qa
 from server.bench.understanding_router import eval_sample, score_method
 from server.bench.understanding_success import load_rows, run_success
+from server.llm.adapters.lora import QA_LORA_METHOD, SHIPPED_QA_LORA, LoraCheckpoint, lora_backend
 from server.router.hidden_state import CLASSES, HiddenStateRouter, RouterCheckpoint
 from server.router.hidden_state import SHIPPED as ROUTER_SHIPPED
 from server.router.prompted import PromptedRouter
@@ -109,6 +111,21 @@ def run_router_section(services, rows: list[dict[str, Any]], *, per_class: int =
     return out
 
 
+def qa_baselines(services, progress: Progress = None) -> dict[str, Any]:  # type: ignore[no-untyped-def]
+    """The QA baselines that run on a backend of their own: the shipped peft LoRA (``qa-lora``) on a
+    fresh copy of the model (the shared one, serving every other section, is left as it is).
+    Empty when the checkpoint is missing or the backend is not an in-process model."""
+    from server.llm.hf_causal import HFCausalLM
+    from server.qa.base_answer import BaseModelQA
+
+    if not SHIPPED_QA_LORA.is_file() or not isinstance(services.llm, HFCausalLM):
+        return {}
+    if progress:
+        progress("QA: loading the LoRA baseline on its own model copy")
+    twin = lora_backend(services.llm, LoraCheckpoint.load(SHIPPED_QA_LORA))
+    return {QA_LORA_METHOD: BaseModelQA(twin, max_new_tokens=services.qa.max_new_tokens)}
+
+
 def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: int | None = None,  # type: ignore[no-untyped-def]
                       question_set: Path = QUESTION_SET, records: Path | None = None,
                       decompose_adapter: str | None = None, progress: Progress = None) -> dict[str, Any]:
@@ -137,6 +154,11 @@ def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: in
         report["success"] = run_success(lambda t: services.plan(t).to_json(), load_rows(), limit=limit,
                                         records_path=records, progress=progress)
     if "qa" in sections:
-        report["qa"] = run_qa(services.qa, services.llm.adapters, heldout(load_qa()), limit=limit, progress=progress)
+        extra = qa_baselines(services, progress)
+        report["qa"] = run_qa(services.qa, services.llm.adapters, heldout(load_qa()), limit=limit, extra=extra,
+                              progress=progress)
+        if not extra:
+            report["qa"]["missing"] = {QA_LORA_METHOD: f"{SHIPPED_QA_LORA} not found: run "
+                                                       "`uspilot train adapter qa --kind lora`"}
     report["seconds"] = round(time.perf_counter() - t0, 1)
     return report

@@ -4,9 +4,10 @@ The held-out slice is fixed by a seed (``heldout``): a seeded shuffle of the fil
 10 % held out. It is the same rule and seed as the QA adapter's training split
 (``server.train.adapter.qa_split``), so the adapter never saw these questions; ``heldout_questions``
 gives them to any other training code that must leave them out. Every available QA method
-answers the same questions: the base model always, and each loaded adapter whose name starts with
-``qa`` (the QA adapter, a LoRA baseline) as ``llm.adapters`` reports them, so adapter rows appear
-without touching this file.
+answers the same questions: the base model always, each loaded adapter whose name starts with
+``qa`` (the QA adapter) as ``llm.adapters`` reports them, and any ``extra`` answerers on backends of
+their own (the peft LoRA baseline ``qa-lora``, which runs on a separate model copy so its injected
+layers never reach the shared model; :func:`server.llm.adapters.lora.lora_backend`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import json
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,17 +77,22 @@ def cosine(predictions: Sequence[str], references: Sequence[str]) -> list[float]
     return [round(float(x), 4) for x in (a * b).sum(-1)]
 
 
-def run_qa(qa, adapters: Sequence[str], rows: Sequence[dict[str, Any]], *, limit: int | None = None,
-           progress=None) -> dict[str, Any]:  # type: ignore[no-untyped-def]
-    """Answer the held-out questions with every QA method and score them against the references."""
+def run_qa(qa, adapters: Sequence[str], rows: Sequence[dict[str, Any]], *, limit: int | None = None,  # type: ignore[no-untyped-def]
+           extra: Mapping[str, Any] | None = None, progress=None) -> dict[str, Any]:
+    """Answer the held-out questions with every QA method and score them against the references.
+
+    ``qa`` answers as the base model and with each QA adapter in ``adapters``; ``extra`` maps further
+    method names to answerers of their own (same ``answer_many``, prompt and token budget), whose base
+    model is the method."""
     items = list(rows)[:limit] if limit else list(rows)
     questions, refs = [r["question"] for r in items], [r["answer"] for r in items]
     report: dict[str, Any] = {"n": len(items), "heldout_seed": HELDOUT_SEED, "methods": {}}
-    for method in qa_methods(adapters):
+    methods = [(m, qa, m) for m in qa_methods(adapters)] + [(m, a, "base") for m, a in (extra or {}).items()]
+    for method, answerer, adapter in methods:
         t0 = time.perf_counter()
         answers: list[str] = []
         for i in range(0, len(questions), ANSWER_BATCH):
-            batch = qa.answer_many(questions[i:i + ANSWER_BATCH], adapter=method)
+            batch = answerer.answer_many(questions[i:i + ANSWER_BATCH], adapter=adapter)
             answers += [a.text for a in batch]
             if progress:
                 progress(f"QA {method}: {len(answers)}/{len(questions)}")

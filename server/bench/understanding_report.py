@@ -53,17 +53,25 @@ def qa_table(section: dict[str, Any]) -> str:
     lines = ["| method | n | ROUGE-L F | MiniLM cosine | seconds |", "|---|---|---|---|---|"]
     for name, row in section["methods"].items():
         lines.append(f"| {name} | {section['n']} | {_f(row['rouge_l'])} | {_f(row['cosine'])} | {row['seconds']} |")
+    for name, why in section.get("missing", {}).items():
+        lines.append(f"| {name} | – | – | – | {why} |")
     return "\n".join(lines)
 
 
 def qa_answers(section: dict[str, Any]) -> str:
+    """The printed answers, question by question, every method's answer under the same reference."""
+    methods = list(section["methods"].items())
+    if not methods:
+        return ""
     parts = []
-    for name, row in section["methods"].items():
-        parts.append(f"#### {name}\n")
-        for k, a in enumerate(row["answers"], 1):
-            answer = " ".join(a["answer"].split()) or "(empty)"
-            parts.append(f"{k}. **Q:** {a['question']}  \n   **Reference:** {' '.join(a['reference'].split())}  \n"
-                         f"   **Answer:** {answer}  \n   ROUGE-L {a['rouge_l']:.3f}, cosine {a['cosine']:.3f}\n")
+    for k, first in enumerate(methods[0][1]["answers"]):
+        lines = [f"{k + 1}. **Q:** {first['question']}  \n   **Reference:** {' '.join(first['reference'].split())}  "]
+        for name, row in methods:
+            if k < len(row["answers"]):
+                a = row["answers"][k]
+                answer = " ".join(a["answer"].split()) or "(empty)"
+                lines.append(f"   **{name}** (ROUGE-L {a['rouge_l']:.3f}, cosine {a['cosine']:.3f}): {answer}  ")
+        parts.append("\n".join(lines).rstrip() + "\n")
     return "\n".join(parts)
 
 

@@ -65,6 +65,25 @@ class HFCausalLM(LLMBackend):
     def adapters(self) -> tuple[str, ...]:
         return self.adapter_bank.names if self.adapter_bank is not None else ()
 
+    def fresh_model(self, dtype: torch.dtype | None = None) -> torch.nn.Module:
+        """A second copy of this backend's weights, loaded again (no adapter hooks, nothing shared), for
+        code that modifies the model it runs on (peft injects its LoRA layers in place). ``dtype``
+        defaults to the backend's (float32 trains ~20× faster than bfloat16 on a CPU without bf16 units)."""
+        model = AutoModelForCausalLM.from_pretrained(self.model_dir, dtype=dtype or self.dtype,
+                                                     attn_implementation=self.model.config._attn_implementation)
+        return model.to(self.device).eval()
+
+    def with_model(self, model: torch.nn.Module) -> HFCausalLM:
+        """A backend over ``model`` (a modified copy of this one's, e.g. the QA LoRA baseline) that shares
+        this backend's tokenizer and settings but not its lock, caches or knowledge adapters."""
+        twin = copy.copy(self)
+        twin.model = model
+        twin._lock = threading.Lock()
+        twin._prefix_cache = OrderedDict()
+        twin._contexts_cache = OrderedDict()
+        twin.adapter_bank = None
+        return twin
+
     def load_adapters(self, paths: Sequence[Path]) -> None:
         """Attach the adapter checkpoints in ``paths`` (hooks on the top-L attention layers).
 

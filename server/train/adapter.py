@@ -19,7 +19,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -131,25 +131,86 @@ def _collate(encoded: list[tuple[list[int], int]], idx: Sequence[int], pad: int
     return ids, mask, labels
 
 
-def adapter_loss(llm: HFCausalLM, name: str, ids: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor
-                 ) -> torch.Tensor:
-    """Mean next-token cross-entropy on the target tokens, with adapter ``name`` on every row.
+def target_loss(model: torch.nn.Module, ids: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor
+                ) -> torch.Tensor:
+    """Mean next-token cross-entropy of causal LM ``model`` on the target tokens (labels != -100).
 
     The vocabulary projection runs on the target positions only (it is a fifth of the model's work).
     """
-    assert llm.adapter_bank is not None
-    with llm.adapter_bank.selecting([name] * ids.shape[0]):
-        hidden = llm.model.model(input_ids=ids, attention_mask=mask, use_cache=False).last_hidden_state
+    hidden = model.model(input_ids=ids, attention_mask=mask, use_cache=False).last_hidden_state
     shifted = labels[:, 1:]
     keep = shifted != -100
-    logits = llm.model.lm_head(hidden[:, :-1][keep])
+    logits = model.lm_head(hidden[:, :-1][keep])
     return torch.nn.functional.cross_entropy(logits.float(), shifted[keep])
+
+
+def adapter_loss(llm: HFCausalLM, name: str, ids: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor
+                 ) -> torch.Tensor:
+    """:func:`target_loss` with knowledge adapter ``name`` on every row."""
+    assert llm.adapter_bank is not None
+    with llm.adapter_bank.selecting([name] * ids.shape[0]):
+        return target_loss(llm.model, ids, mask, labels)
+
+
+def run_steps(encoded: list[tuple[list[int], int]], pad: int, params: Sequence[torch.nn.Parameter],
+              loss_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor],
+              save: Callable[[dict[str, Any]], None], cfg: AdapterTrainConfig, metrics: dict[str, Any], *,
+              desc: str, progress: bool = True) -> dict[str, Any]:
+    """The one training loop of every adapter kind (LLaMA-Adapter, LoRA baseline): AdamW on ``params``
+    with linear warm-up and cosine decay to a tenth, batches of length-sorted buckets in a ``cfg.seed``
+    order, a checkpoint (``save(metrics)``) every ``cfg.checkpoint_every`` steps and at the end.
+
+    Returns ``metrics`` completed with the loss curve and timings (the caller adds kind-specific ones
+    and writes the metrics file)."""
+    rng = random.Random(cfg.seed)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+
+    def lr_at(step: int) -> float:  # linear warm-up, cosine decay to a tenth
+        if step < cfg.warmup:
+            return cfg.lr * (step + 1) / cfg.warmup
+        progress_ = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
+        return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress_)))
+
+    queue: list[list[int]] = []
+    losses: list[float] = []
+    metrics = {**metrics, "config": asdict(cfg), "parameters": sum(p.numel() for p in params),
+               "torch_threads": torch.get_num_threads()}
+    t0 = time.perf_counter()
+    bar = tqdm(range(cfg.steps), desc=desc, disable=not progress)
+    for step in bar:
+        if not queue:
+            queue = _batches(encoded, cfg, rng)
+        ids, mask, labels = _collate(encoded, queue.pop(), pad)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step)
+        loss = loss_fn(ids, mask, labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+        bar.set_postfix(loss=f"{sum(losses[-10:]) / len(losses[-10:]):.3f}")
+        if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
+            save({**metrics, "step": step + 1})
+    for p in params:
+        p.requires_grad_(False)
+    window = max(1, min(10, len(losses)))
+    metrics.update({
+        "steps": cfg.steps, "epochs": round(cfg.steps * cfg.batch_size / max(len(encoded), 1), 2),
+        "train_seconds": round(time.perf_counter() - t0, 1),
+        "loss_first": round(sum(losses[:window]) / window, 4), "loss_last": round(sum(losses[-window:]) / window, 4),
+        "loss_curve": [round(sum(losses[k:k + 10]) / len(losses[k:k + 10]), 4) for k in range(0, len(losses), 10)],
+    })
+    return metrics
 
 
 def _save(adapter, llm: HFCausalLM, metrics: dict[str, Any], out: Path) -> None:  # type: ignore[no-untyped-def]
     tmp = out.with_suffix(".pt.tmp")
     AdapterCheckpoint.of(adapter, llm.name, metrics).save(tmp)
     os.replace(tmp, out)
+
+
+def _write_metrics(metrics: dict[str, Any], out: Path) -> None:
+    out.with_suffix(".metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
 
 
 def train_adapter(llm: HFCausalLM, task: str, *, cfg: AdapterTrainConfig | None = None, data: Path | None = None,
@@ -159,7 +220,6 @@ def train_adapter(llm: HFCausalLM, task: str, *, cfg: AdapterTrainConfig | None 
     out = out or SHIPPED_DIR / f"{task}.pt"
     random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
-    rng = random.Random(cfg.seed)
     pairs, source = load_task(llm, task, data)
     encoded = _encode(llm, pairs, cfg.max_tokens)
     if llm.adapter_bank is not None and task in llm.adapter_bank.names:
@@ -174,45 +234,58 @@ def train_adapter(llm: HFCausalLM, task: str, *, cfg: AdapterTrainConfig | None 
     bank.add(adapter)
     for p in llm.model.parameters():
         p.requires_grad_(False)
-    opt = torch.optim.AdamW(adapter.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-
-    def lr_at(step: int) -> float:  # linear warm-up, cosine decay to a tenth
-        if step < cfg.warmup:
-            return cfg.lr * (step + 1) / cfg.warmup
-        progress_ = (step - cfg.warmup) / max(cfg.steps - cfg.warmup, 1)
-        return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * progress_)))
-
-    pad = llm.tokenizer.pad_token_id
-    queue: list[list[int]] = []
-    losses: list[float] = []
-    metrics: dict[str, Any] = {"task": task, **source, "config": asdict(cfg), "model": llm.name,
-                               "parameters": sum(p.numel() for p in adapter.parameters()),
-                               "torch_threads": torch.get_num_threads()}
-    t0 = time.perf_counter()
-    bar = tqdm(range(cfg.steps), desc=f"adapter {task}", disable=not progress)
-    for step in bar:
-        if not queue:
-            queue = _batches(encoded, cfg, rng)
-        ids, mask, labels = _collate(encoded, queue.pop(), pad)
-        for group in opt.param_groups:
-            group["lr"] = lr_at(step)
-        loss = adapter_loss(llm, task, ids, mask, labels)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        bar.set_postfix(loss=f"{sum(losses[-10:]) / len(losses[-10:]):.3f}")
-        if cfg.checkpoint_every and (step + 1) % cfg.checkpoint_every == 0 and step + 1 < cfg.steps:
-            _save(adapter, llm, {**metrics, "step": step + 1}, out)
-    adapter.requires_grad_(False)
-    window = max(1, min(10, len(losses)))
-    metrics.update({
-        "steps": cfg.steps, "epochs": round(cfg.steps * cfg.batch_size / max(len(encoded), 1), 2),
-        "train_seconds": round(time.perf_counter() - t0, 1),
-        "loss_first": round(sum(losses[:window]) / window, 4), "loss_last": round(sum(losses[-window:]) / window, 4),
-        "loss_curve": [round(sum(losses[k:k + 10]) / len(losses[k:k + 10]), 4) for k in range(0, len(losses), 10)],
-        "gate_mean_abs": round(float(adapter.gate.abs().mean()), 4),
-    })
+    metrics = run_steps(
+        encoded, llm.tokenizer.pad_token_id, list(adapter.parameters()),
+        lambda ids, mask, labels: adapter_loss(llm, task, ids, mask, labels),
+        lambda m: _save(adapter, llm, m, out), cfg, {"task": task, **source, "model": llm.name},
+        desc=f"adapter {task}", progress=progress)
+    metrics["gate_mean_abs"] = round(float(adapter.gate.abs().mean()), 4)
     _save(adapter, llm, metrics, out)
-    out.with_suffix(".metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    _write_metrics(metrics, out)
+    return metrics
+
+
+def train_lora(llm: HFCausalLM, task: str = "qa", *, cfg: AdapterTrainConfig | None = None, data: Path | None = None,
+               out: Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """The LoRA baseline of adapter ``task``: the same data, split, prompt, token cut, steps, batches (the
+    same seed, so the same batch order), schedule and target-only loss as :func:`train_adapter`, on a
+    fresh float32 copy of ``llm``'s weights (``llm`` itself is untouched); only the learning rate differs
+    (``LORA_LR`` by default) and the training dtype (float32; the adapter trained in the backend's
+    bf16). Rank 3 on q/v of the top ``cfg.layers`` layers: as many parameters as the adapter's prompts."""
+    from server.llm.adapters.lora import (
+        LORA_ALPHA,
+        LORA_LR,
+        LORA_RANK,
+        LORA_TARGETS,
+        SHIPPED_LORA_DIR,
+        LoraCheckpoint,
+        inject_lora,
+        lora_layers,
+        lora_parameters,
+    )
+
+    cfg = cfg or AdapterTrainConfig(steps=DEFAULT_STEPS.get(task, 150), lr=LORA_LR)
+    out = out or SHIPPED_LORA_DIR / f"{task}.pt"
+    random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    pairs, source = load_task(llm, task, data)
+    encoded = _encode(llm, pairs, cfg.max_tokens)
+    layers = lora_layers(llm.num_layers, cfg.layers)
+    shape = {"rank": LORA_RANK, "alpha": LORA_ALPHA, "targets": LORA_TARGETS, "layers": layers}
+    # float32 for training (a bf16 step takes ~20× as long on this AVX2-only CPU); the checkpoint is
+    # then served on a copy in the backend's dtype (bf16), as the QA adapter is.
+    model = inject_lora(llm.fresh_model(torch.float32), **shape, seed=cfg.seed)
+    name = f"{task}-lora"
+
+    def save(m: dict[str, Any]) -> None:
+        LoraCheckpoint.of(model, name, llm.name, **shape, metrics=m).save(out)
+
+    metrics = run_steps(
+        encoded, llm.tokenizer.pad_token_id, lora_parameters(model),
+        lambda ids, mask, labels: target_loss(model, ids, mask, labels), save, cfg,
+        {"task": task, "kind": "lora", **source, "model": llm.name, "train_dtype": "float32",
+         "lora": {k: list(v) if isinstance(v, tuple) else v for k, v in shape.items()}},
+        desc=f"lora {task}", progress=progress)
+    save(metrics)
+    _write_metrics(metrics, out)
     return metrics
