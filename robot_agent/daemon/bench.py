@@ -232,6 +232,10 @@ def _echo_main(redis_url: str, stream: str, events: str, group: str) -> None:
                 r.xack(stream, group, raw_id)
 
 
+#: How long the baseline waits for its echo process to start and answer the first (warm-up) message.
+ECHO_STARTUP_TIMEOUT_S = 60.0
+
+
 def _bench_baseline(
     client: redis.Redis, url: str, prefix: str, n: int, warmup: int, timeout_s: float, in_process: bool
 ) -> dict[str, float]:
@@ -249,7 +253,10 @@ def _bench_baseline(
         for k in range(warmup + n):
             t0 = time.perf_counter()
             client.xadd(stream, {"k": str(k)})
-            reply = client.xread({events: last}, count=1, block=int(timeout_s * 1000))
+            # The first answer also waits for the spawned echo process to start (imports: seconds on a busy
+            # machine); it is a warm-up message, never timed.
+            wait_s = max(timeout_s, ECHO_STARTUP_TIMEOUT_S) if k == 0 else timeout_s
+            reply = client.xread({events: last}, count=1, block=int(wait_s * 1000))
             if not reply:
                 raise TimeoutError("baseline echo did not answer")
             last = reply[0][1][0][0]
