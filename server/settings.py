@@ -237,6 +237,9 @@ class Settings(BaseSettings):
     cors_origins: list[str] = Field(default_factory=list)
     log_format: Literal["json", "text"] = "json"
     log_level: str = "INFO"
+    #: Give freed heap memory back to the OS this often (shared/heap.py; glibc keeps freed tensors' pages
+    #: otherwise and RSS only rises). None disables.
+    heap_trim_interval_s: float | None = Field(default=60.0, gt=0)
     llm: LLMSettings = Field(default_factory=LLMSettings)
     router: RouterSettings = Field(default_factory=RouterSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)

@@ -43,6 +43,7 @@ from robot_agent.daemon.steps_store import DoneStore, outcome_field, step_field
 from shared.api_graph import ApiGraph
 from shared.errors import EnvelopeError
 from shared.graph_io import load_shipped_graph
+from shared.heap import HeapTrimmer
 from shared.plan import PlanValidationError, ensure_valid
 from shared.streams import CommandEnvelope, StepEventEnvelope, decode_entry
 from shared.version import SCHEMA_VERSION
@@ -169,6 +170,7 @@ class Agent:
         self._busy = False
         self._stopped_for_outage = False
         self._latch_kind: LatchKind = "estop"  # what latched the guard, for refusals and the persisted record
+        self.heap = HeapTrimmer(config.heap_trim_interval_s)
         self.r = make_client(config)
         self._accept_sha = ""  # loaded in _setup (again after every reconnect: Redis may have restarted)
         self._wire(self.r)
@@ -492,6 +494,7 @@ class Agent:
             self._busy = False
             self.telemetry.set_context(None, None)
             self.frames.set_context(None, None)
+            self.heap.maybe_trim()  # after the plan's outcome is recorded, never inside a motion
 
     def _run_steps(self, entry_id: str, env: CommandEnvelope, *, already_accepted: bool = False) -> str:
         plan, key = env.plan, env.idempotency_key

@@ -75,6 +75,9 @@ class DaemonConfig(BaseModel):
     #: by a few KB every scan for the daemon's life). The server's sessions live as long by default
     #: (execution.session_ttl_s), so a session's outcome stays readable. None keeps them for ever.
     done_retention_s: float | None = Field(default=7 * 24 * 3600.0, gt=0)
+    #: After a plan, give freed heap memory back to the OS at most this often (shared/heap.py: without it
+    #: the agent's RSS rose ~1.4 MB a scan, all of it free but kept by glibc). None disables.
+    heap_trim_interval_s: float | None = Field(default=10.0, gt=0)
     #: How long a held plan (interrupt between steps) waits between control polls.
     hold_poll_s: float = Field(default=0.002, gt=0)
 

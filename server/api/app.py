@@ -32,6 +32,7 @@ from server.observability.logs import configure_logging
 from server.observability.metrics import Metrics
 from server.security.auth import Authenticator
 from server.settings import MAX_REQUEST_CHARS, Settings, get_settings
+from shared.heap import release_free_heap
 
 #: Bodies larger than this are refused before parsing: a 4,000-character request fits many times over.
 MAX_BODY_BYTES = 64 * 1024
@@ -68,6 +69,15 @@ def redis_url_with_credentials(settings: Settings) -> str:
     return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
 
 
+async def trim_heap_periodically(interval_s: float | None) -> None:
+    """Every ``interval_s``, hand freed heap pages back to the OS (off the event loop: it walks the heap)."""
+    if interval_s is None:
+        return
+    while True:
+        await asyncio.sleep(interval_s)
+        await asyncio.to_thread(release_free_heap)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     metrics = Metrics()
@@ -92,10 +102,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         auditor = asyncio.create_task(outcome_auditor(app.state.link, app.state.audit, settings.audit.outcome_poll_s))
         beats = asyncio.create_task(server_heartbeats(app.state.link, lambda: set(app.state.robots_seen),
                                                       settings.execution.server_heartbeat_period_s))
+        trims = asyncio.create_task(trim_heap_periodically(settings.heap_trim_interval_s))
         try:
             yield
         finally:
-            await stop_tasks([auditor, beats, *app.state.background])
+            await stop_tasks([auditor, beats, trims, *app.state.background])
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(app.state.redis.aclose(), SHUTDOWN_GRACE_S)
             await run_in_threadpool(app.state.services.close)

@@ -63,12 +63,14 @@ def test_retention_may_not_undercut_the_command_age_limit() -> None:
 def test_a_running_agent_keeps_the_done_hash_bounded(
     redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
 ) -> None:
-    cfg = agent_config(stream_names, redis_url, done_retention_s=0.5, max_command_age_s=0.5)
-    with running_agent(cfg, FakeRunner(cycles=1)):
+    cfg = agent_config(stream_names, redis_url, done_retention_s=0.5, max_command_age_s=0.5,
+                       heap_trim_interval_s=3600.0)
+    with running_agent(cfg, FakeRunner(cycles=1)) as agent:
         for n in range(4):
             send_command(redis_client, stream_names, make_plan(CHAIN[:2]), f"p{n}")
             wait_for(lambda n=n: _outcome(redis_client, stream_names, f"p{n}"), what=f"p{n} finished")
             time.sleep(0.6)
+        assert agent.heap.trims == 1  # after the first plan, then rate-limited (shared/heap.py)
     fields = {k.decode() for k in redis_client.hkeys(stream_names.done)}
     assert fields == {"p3:0", "p3:1", "p3:outcome"}, fields  # the three earlier plans were forgotten
     assert redis_client.zcard(f"{stream_names.done}:finished") == 1
