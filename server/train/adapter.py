@@ -105,6 +105,8 @@ def _encode(llm: HFCausalLM, pairs: Sequence[tuple[str, str]], max_tokens: int) 
     for prompt, target in pairs:
         p = llm.tokenizer(prompt, add_special_tokens=False).input_ids
         t = llm.tokenizer(target, add_special_tokens=False).input_ids
+        if len(p) >= max_tokens:  # no target token left: the loss would be NaN, not a number to train on
+            raise ValueError(f"a prompt of {len(p)} tokens leaves no target within max_tokens={max_tokens}")
         out.append(((p + t)[:max_tokens], len(p)))
     return out
 

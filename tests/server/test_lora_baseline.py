@@ -52,7 +52,7 @@ def trained(hf: HFCausalLM, base_logits: torch.Tensor, tmp_path_factory: pytest.
     data = tmp / "qa.jsonl"
     data.write_text("".join(line + "\n" for line in QA_DATA.read_text(encoding="utf-8").splitlines()[:20]))
     out = tmp / "qa.pt"
-    cfg = AdapterTrainConfig(steps=2, batch_size=2, lr=2e-2, warmup=1, max_tokens=48, checkpoint_every=1)
+    cfg = AdapterTrainConfig(steps=2, batch_size=2, lr=2e-2, warmup=1, max_tokens=80, checkpoint_every=1)  # prompts: ≤ 48
     metrics = train_lora(hf, "qa", cfg=cfg, data=data, out=out, progress=False)
     yield metrics, out
 
@@ -88,7 +88,7 @@ def test_a_short_real_training_run_moves_the_lora(hf: HFCausalLM, trained: tuple
     assert len(b) == 48 and all(float(v.abs().max()) > 0 for v in b)  # every B left zero
     # The loss of the trained LoRA on a training batch is no longer the base model's.
     rows = [json.loads(x) for x in QA_DATA.read_text(encoding="utf-8").splitlines()[:4]]
-    ids, mask, labels = _collate(_encode(hf, qa_pairs(hf, rows), 48), [0, 1, 2, 3], hf.tokenizer.pad_token_id)
+    ids, mask, labels = _collate(_encode(hf, qa_pairs(hf, rows), 80), [0, 1, 2, 3], hf.tokenizer.pad_token_id)
     with torch.inference_mode():
         base = target_loss(hf.fresh_model(torch.float32), ids, mask, labels)
         tuned = target_loss(ckpt.apply_to(hf.fresh_model(torch.float32)), ids, mask, labels)
