@@ -30,6 +30,7 @@ from tests.robot_agent.test_daemon_support import (
     done_fields,
     events,
     make_plan,
+    reset_estop_cli,
     running_agent,
     sample,
     send_command,
@@ -266,19 +267,11 @@ def test_estop_aborts_skips_the_rest_and_latches(
 def test_reset_estop_cli_clears_the_latch_of_a_running_agent(
     redis_client: redis.Redis, stream_names: StreamNames, redis_url: str
 ) -> None:
-    import subprocess
-    import sys
-
     runner = FakeRunner(cycles=1)
     with running_agent(agent_config(stream_names, redis_url), runner) as agent:
         send_control(redis_client, stream_names, "estop")
         wait_for(lambda: agent.guard.estopped, what="latched")
-        proc = subprocess.run(
-            [sys.executable, "-m", "robot_agent.daemon", "reset-estop", "--redis-url", redis_url,
-             "--prefix", stream_names.prefix, "--robot-id", stream_names.robot_id, "--operator", "Dr Ada",
-             "--note", "patient repositioned"],
-            check=False, capture_output=True, text=True, timeout=60,
-        )
+        proc = reset_estop_cli(redis_url, stream_names, "--operator", "Dr Ada", "--note", "patient repositioned")
         assert proc.returncode == 0 and "cleared by Dr Ada" in proc.stdout, proc.stdout + proc.stderr
         resets = [f for _id, f in redis_client.xrange(stream_names.audit) if f[b"verdict"] == b"latch_reset"]
         assert len(resets) == 1 and resets[0][b"operator"] == b"Dr Ada"

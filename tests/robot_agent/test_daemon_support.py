@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -186,3 +188,12 @@ def outcome(r: redis.Redis, names: StreamNames, key: str) -> dict | None:
     """The plan outcome the agent recorded for idempotency key ``key`` (None while it runs)."""
     raw = r.hget(names.done, f"{key}:outcome")
     return None if raw is None else json.loads(raw)
+
+
+def reset_estop_cli(redis_url: str, names: StreamNames, *extra: str) -> subprocess.CompletedProcess[str]:
+    """``python -m robot_agent.daemon reset-estop`` for ``names``'s robot, as a person on the robot PC runs it."""
+    return subprocess.run(
+        [sys.executable, "-m", "robot_agent.daemon", "reset-estop", "--redis-url", redis_url,
+         "--prefix", names.prefix, "--robot-id", names.robot_id, *extra],
+        check=False, capture_output=True, text=True, timeout=60,
+    )

@@ -7,8 +7,6 @@ acknowledgement, written to the audit stream with the latch it cleared, lets the
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import dataclass
 
 import pytest
@@ -25,6 +23,7 @@ from tests.robot_agent.test_daemon_support import (
     agent_config,
     events,
     make_plan,
+    reset_estop_cli,
     running_agent,
     send_command,
     send_control,
@@ -79,7 +78,7 @@ def test_a_protective_stop_latches_until_a_named_operator_resets_it(
 ) -> None:
     cfg = agent_config(stream_names, redis_url)
     runner = TrippingRunner(cycles=1, trip_api="apply_gel")
-    with running_agent(cfg, runner) as agent:
+    with running_agent(cfg, runner):
         send_command(redis_client, stream_names, make_plan(), "trip")
         outcome = wait_for(lambda: _outcome(redis_client, stream_names, "trip"), what="outcome")
         assert outcome["status"] == "failed" and "protective stop" in outcome["detail"]
@@ -131,11 +130,7 @@ def test_an_outside_reset_also_clears_the_runners_limiter(
     with running_agent(cfg, runner) as agent:
         send_command(redis_client, stream_names, make_plan(CHAIN[:1]), "t")
         wait_for(lambda: agent.guard.estopped, what="latched after the trip")
-        proc = subprocess.run(
-            [sys.executable, "-m", "robot_agent.daemon", "reset-estop", "--redis-url", redis_url,
-             "--prefix", stream_names.prefix, "--robot-id", stream_names.robot_id, "--operator", "nurse B"],
-            check=False, capture_output=True, text=True, timeout=60,
-        )
+        proc = reset_estop_cli(redis_url, stream_names, "--operator", "nurse B")
         assert proc.returncode == 0 and "cleared by nurse B" in proc.stdout, proc.stdout + proc.stderr
         wait_for(lambda: not agent.guard.estopped, what="the agent sees the reset")
         assert runner.resets == 1 and runner.tripped is None
@@ -150,11 +145,7 @@ def test_a_reset_without_an_operator_is_refused_and_keeps_the_latch(
 ) -> None:
     cfg = agent_config(stream_names, redis_url)
     redis_client.set(cfg.estop_key, json.dumps({"kind": "estop", "reason": "panel button"}))
-    proc = subprocess.run(
-        [sys.executable, "-m", "robot_agent.daemon", "reset-estop", "--redis-url", redis_url,
-         "--prefix", stream_names.prefix, "--robot-id", stream_names.robot_id],
-        check=False, capture_output=True, text=True, timeout=60,
-    )
+    proc = reset_estop_cli(redis_url, stream_names)
     assert proc.returncode == 2 and "--operator" in proc.stderr and not proc.stdout
     # The product CLI says the same, with exit 2 and no traceback.
     monkeypatch.setenv("USPILOT_AGENT_DAEMON__REDIS_URL", redis_url)
