@@ -8,9 +8,11 @@ random moment of the contact phase:
 
 * ``pause_agent``: SIGSTOP 0.6-2 s, SIGCONT. The simulated physics stops with the process (a real arm
   would not), so the figure that matters is what the first cycle after SIGCONT does: the limiter's
-  watchdog (500 ms) trips, a protective stop lifts the probe. The trip latches until a person resets it,
-  so the agent is restarted after a trip. A pause that lands inside the imaging frame hook is not seen:
-  the sweep loop kicks the watchdog after each frame (counted as ``pauses_not_tripped``).
+  watchdog (500 ms) trips, a protective stop lifts the probe -- also when the pause lands inside the
+  imaging frame hook (the sweep excuses a frame's own work only up to the watchdog's timeout). The trip
+  latches the robot until a person acknowledges it, so the bench resets the latch as a named operator
+  (audited) before the next run; ``pauses_not_tripped`` counts pauses the watchdog missed (should be 0,
+  except a pause between motions, when no motion is running and there is nothing to watch).
 * ``restart_redis``: the agent's private, durable Redis is SIGKILLed and restarted: the next control poll
   fails, the cycle ABORTs, the agent stops in place and retracts, and reports the plan interrupted.
 * ``server_heartbeat_loss``: the bench beats for the robot as the server does (once a second) and stops
@@ -46,6 +48,7 @@ from typing import Any
 import numpy as np
 import redis
 
+from robot_agent.daemon.agent import reset_robot_latch
 from robot_agent.daemon.faults import (
     Bench,
     PrivateRedis,
@@ -131,8 +134,18 @@ class ProbedSimRunner:
                 self._detect(decision.reason or "abort")
             return decision
 
+        excuse = motion.limiter.excuse
+
+        def probed_excuse(work_s: float, what: str) -> None:  # a stall inside the frame hook trips here
+            try:
+                excuse(work_s, what)
+            except ProtectiveStop as exc:
+                self._detect(f"protective stop: {exc.reason}")
+                raise
+
         world.step = probed_step  # type: ignore[method-assign]
         motion._cycle = probed_cycle  # type: ignore[method-assign]
+        motion.limiter.excuse = probed_excuse  # type: ignore[method-assign]
         frame_hook = motion.on_frame
         if frame_hook is not None:
             def probed_frame(*args: Any) -> Any:
@@ -203,6 +216,14 @@ class ProbedSimRunner:
         else:
             self._record(f"abort {self._tag} {time.time():.6f} {out.status}: {out.detail}"[:500])
         return out
+
+    @property
+    def protective_stop(self) -> str | None:
+        return self.sim.protective_stop
+
+    def reset_protective_stop(self) -> None:
+        self._record(f"limiter_reset {time.time():.6f}")
+        self.sim.reset_protective_stop()
 
     def safe_stop(self, reason: str) -> None:
         self._record(f"safe_stop {time.time():.6f} {reason}")
@@ -286,6 +307,8 @@ def _judge(bench: Bench, tally: SimTally, run: int, key: str, outcome: dict | No
     """Check one run's plan and record its figures; the run's first detection in contact (or None)."""
     log = bench.runner_log()
     failures += check_plan(log, key, len(SWEEP), outcome, expect)
+    why = f" (the plan ended {(outcome or {}).get('status', 'lost')}: {(outcome or {}).get('detail', '')[:200]})"
+    failures[:] = [f + why if f.endswith("never touched the skin") else f for f in failures]
     tally.outcomes[(outcome or {}).get("status", "lost")] += 1
     dets = detections(log, key)
     det = next((d for d in dets if d["in_contact"]), None)  # the safe-state figures are taken in contact
@@ -317,18 +340,27 @@ def _judge(bench: Bench, tally: SimTally, run: int, key: str, outcome: dict | No
     return det
 
 
+def acknowledge_and_home(bench: Bench, run: int) -> None:
+    """What an operator does after a protective stop: acknowledge it (audited), then send the arm home, so
+    the next exam starts from a known pose (from the retract's pose the nearest arm configuration may not
+    reach the next sweep: docs/soak.md)."""
+    reset_robot_latch(bench.config, operator="faults bench", note=f"before run {run}: probe checked")
+    key = f"home-before-{run}"
+    bench.send(command_fields(make_plan([{"api": "return_home"}]), key))
+    outcome = bench.wait_outcomes([key], PLAN_TIMEOUT_S)[key]
+    if (outcome or {}).get("status") != "completed":
+        raise RuntimeError(f"the arm did not go home after the reset: {outcome}")
+
+
 def sim_pause_agent(bench: Bench, rng: random.Random, runs: int, progress: Callable[[str], None]) -> SimTally:
-    """SIGSTOP in contact, SIGCONT: the limiter's watchdog trips on the first cycle after it (outcome
-    ``failed``, protective stop) -- unless the pause landed inside the imaging frame hook, after which the
-    sweep loop kicks the watchdog (robot_agent/control/motion.py), so the sweep goes on (``completed``)."""
+    """SIGSTOP in contact, SIGCONT: the limiter's watchdog trips on the first cycle after it, or at the end
+    of the frame work it interrupted (outcome ``failed``, protective stop); the latch it leaves is reset by
+    the bench as an operator would, audited, before the next run."""
     tally = SimTally()
     masked = 0
-    restart = False
     for run in range(runs):
-        if restart:  # the watchdog trip latched the limiter: a person would reset it; the bench restarts the agent
-            bench.stop()
-            bench.spawn()
-            bench.wait_up(AGENT_START_TIMEOUT_S)
+        if bench.r.exists(bench.config.estop_key):
+            acknowledge_and_home(bench, run)
         assert bench.proc is not None
         key, failures = f"simpause{run}", []
         bench.send(command_fields(make_plan(SWEEP), key))
@@ -343,21 +375,22 @@ def sim_pause_agent(bench: Bench, rng: random.Random, runs: int, progress: Calla
         outcome = _await_outcome(bench, key)
         tripped = (outcome or {}).get("status") != "completed"
         masked += not tripped
-        restart = tripped
         det = _judge(bench, tally, run, key, outcome, "failed" if tripped else "completed",
                      "watchdog" if tripped else None, t_cont, failures)
         progress(f"sim pause_agent {run + 1}/{runs}: {pause_s:.2f} s, {(outcome or {}).get('status')}, "
                  f"{(det or {}).get('reason')}")
     stalls = [line.split() for line in bench.runner_log() if line.startswith("stall simpause")]
     tally.extra["pauses_not_tripped"] = masked
+    tally.extra["latch_resets"] = sum(1 for a in bench.audit()
+                                      if a.get("verdict") == "latch_reset" and a.get("operator") == "faults bench")
     tally.extra["stalls_seen_by_runner"] = [{"gap_ms": int(x[2]), "in_frame_hook_ms": int(x[3]),
                                              "in_contact": x[4] == "1", "watchdog_armed": x[5] == "1"}
                                             for x in stalls]
     tally.extra["note"] = ("SIGSTOP also stops the simulated physics; detection is the limiter's watchdog on the "
-                           "first cycle after SIGCONT (detect_delay_ms from SIGCONT); the agent is restarted "
-                           "after a trip because the protective stop latches until a person resets it. "
-                           "pauses_not_tripped: the pause landed in the imaging frame hook, after which the sweep "
-                           "loop kicks the watchdog, so the stall went unseen and the sweep completed")
+                           "first cycle after SIGCONT, or at the end of the frame work the pause interrupted "
+                           "(detect_delay_ms from SIGCONT); a trip latches the robot until a person acknowledges "
+                           "it, so the bench resets the latch as an operator (audited) before the next run. "
+                           "pauses_not_tripped: pauses the watchdog did not see (between motions nothing runs)")
     return tally
 
 
