@@ -29,7 +29,9 @@ WORKDIR /app
 
 # 1. The robot PC's dependencies only (the same specs as pyproject.toml, without torch and the models).
 COPY deployments/agent-requirements.txt deployments/agent-requirements.txt
-RUN pip install --no-cache-dir -r deployments/agent-requirements.txt
+# constraints.txt: the versions the test suite passed with (the SBOM's), so the image matches what was tested.
+COPY constraints.txt constraints.txt
+RUN pip install --no-cache-dir -c constraints.txt -r deployments/agent-requirements.txt
 
 # 2. The project itself without its declared dependencies: the server's (torch, transformers) stay out.
 COPY pyproject.toml README.md ./
