@@ -308,7 +308,7 @@ def _judge(bench: Bench, tally: SimTally, run: int, key: str, outcome: dict | No
     log = bench.runner_log()
     failures += check_plan(log, key, len(SWEEP), outcome, expect)
     why = f" (the plan ended {(outcome or {}).get('status', 'lost')}: {(outcome or {}).get('detail', '')[:200]})"
-    failures[:] = [f + why if f.endswith("never touched the skin") else f for f in failures]
+    failures[:] = [f + why if f.endswith("never touched the skin") or ", expected " in f else f for f in failures]
     tally.outcomes[(outcome or {}).get("status", "lost")] += 1
     dets = detections(log, key)
     det = next((d for d in dets if d["in_contact"]), None)  # the safe-state figures are taken in contact
@@ -340,10 +340,14 @@ def _judge(bench: Bench, tally: SimTally, run: int, key: str, outcome: dict | No
     return det
 
 
-def acknowledge_and_home(bench: Bench, run: int) -> None:
-    """What an operator does after a protective stop: acknowledge it (audited), then send the arm home, so
-    the next exam starts from a known pose (from the retract's pose the nearest arm configuration may not
-    reach the next sweep: docs/soak.md)."""
+def acknowledge_if_latched(bench: Bench, run: int, tally: SimTally) -> None:
+    """What an operator does after a protective stop (or an e-stop) before the next exam: acknowledge it
+    (audited), then send the arm home, so the next run starts from a known pose (from the retract's pose
+    the nearest arm configuration may not reach the next sweep: docs/soak.md). Counted per fault."""
+    tally.extra.setdefault("latch_resets", 0)
+    if not bench.r.exists(bench.config.estop_key):
+        return
+    tally.extra["latch_resets"] += 1
     reset_robot_latch(bench.config, operator="faults bench", note=f"before run {run}: probe checked")
     key = f"home-before-{run}"
     bench.send(command_fields(make_plan([{"api": "return_home"}]), key))
@@ -359,8 +363,7 @@ def sim_pause_agent(bench: Bench, rng: random.Random, runs: int, progress: Calla
     tally = SimTally()
     masked = 0
     for run in range(runs):
-        if bench.r.exists(bench.config.estop_key):
-            acknowledge_and_home(bench, run)
+        acknowledge_if_latched(bench, run, tally)
         assert bench.proc is not None
         key, failures = f"simpause{run}", []
         bench.send(command_fields(make_plan(SWEEP), key))
@@ -381,8 +384,6 @@ def sim_pause_agent(bench: Bench, rng: random.Random, runs: int, progress: Calla
                  f"{(det or {}).get('reason')}")
     stalls = [line.split() for line in bench.runner_log() if line.startswith("stall simpause")]
     tally.extra["pauses_not_tripped"] = masked
-    tally.extra["latch_resets"] = sum(1 for a in bench.audit()
-                                      if a.get("verdict") == "latch_reset" and a.get("operator") == "faults bench")
     tally.extra["stalls_seen_by_runner"] = [{"gap_ms": int(x[2]), "in_frame_hook_ms": int(x[3]),
                                              "in_contact": x[4] == "1", "watchdog_armed": x[5] == "1"}
                                             for x in stalls]
@@ -399,6 +400,7 @@ def sim_restart_redis(bench: Bench, rng: random.Random, runs: int, progress: Cal
     assert redis_ctl is not None
     tally = SimTally()
     for run in range(runs):
+        acknowledge_if_latched(bench, run, tally)
         key, failures = f"simredis{run}", []
         bench.send(command_fields(make_plan(SWEEP), key))
         if contact_started(bench, key) is None:
@@ -421,6 +423,7 @@ def sim_server_heartbeat_loss(bench: Bench, rng: random.Random, runs: int,
     tally = SimTally()
     timeout_s = bench.config.server_heartbeat_timeout_s or 0.0
     for run in range(runs):
+        acknowledge_if_latched(bench, run, tally)
         key, failures = f"simquiet{run}", []
         beats = ServerBeats(bench.r, bench.names.server_heartbeat, bench.names.robot_id)
         beats.start()
@@ -460,6 +463,7 @@ def sim_slow_consumer(bench: Bench, rng: random.Random, runs: int, progress: Cal
     slack = trim_slack(bench.r)
     max_len = dict.fromkeys(streams, 0)
     for run in range(runs):
+        acknowledge_if_latched(bench, run, tally)
         key, failures = f"simslow{run}", []
         threads = [LengthSampler(bench.agent_url, streams),
                    LaggingViewer(bench.agent_url, streams, count=rng.choice((5, 10, 50)),
