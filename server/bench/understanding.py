@@ -118,11 +118,12 @@ def qa_baselines(services, progress: Progress = None) -> dict[str, Any]:  # type
     from server.llm.hf_causal import HFCausalLM
     from server.qa.base_answer import BaseModelQA
 
-    if not SHIPPED_QA_LORA.is_file() or not isinstance(services.llm, HFCausalLM):
+    llm = getattr(services.llm, "inner", services.llm)  # the micro-batcher wraps the in-process model
+    if not SHIPPED_QA_LORA.is_file() or not isinstance(llm, HFCausalLM):
         return {}
     if progress:
         progress("QA: loading the LoRA baseline on its own model copy")
-    twin = lora_backend(services.llm, LoraCheckpoint.load(SHIPPED_QA_LORA))
+    twin = lora_backend(llm, LoraCheckpoint.load(SHIPPED_QA_LORA))
     return {QA_LORA_METHOD: BaseModelQA(twin, max_new_tokens=services.qa.max_new_tokens)}
 
 
@@ -158,7 +159,8 @@ def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: in
         report["qa"] = run_qa(services.qa, services.llm.adapters, heldout(load_qa()), limit=limit, extra=extra,
                               progress=progress)
         if not extra:
-            report["qa"]["missing"] = {QA_LORA_METHOD: f"{SHIPPED_QA_LORA} not found: run "
-                                                       "`uspilot train adapter qa --kind lora`"}
+            why = (f"{SHIPPED_QA_LORA} not found: run `uspilot train adapter qa --kind lora`"
+                   if not SHIPPED_QA_LORA.is_file() else "needs an in-process model (embedded or hf backend)")
+            report["qa"]["missing"] = {QA_LORA_METHOD: why}
     report["seconds"] = round(time.perf_counter() - t0, 1)
     return report

@@ -122,7 +122,8 @@ def test_router_section_on_a_tiny_sample(services: Services) -> None:
 
 
 def test_cli_quick_run_emits_the_sections() -> None:
-    proc = uspilot("--sections", "success,qa", "--limit", "1", "--json")
+    # A hang bound, not a timing: the QA section now also loads the LoRA baseline's own model copy.
+    proc = uspilot("--sections", "success,qa", "--limit", "1", "--json", timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads(proc.stdout.strip().splitlines()[-1])
     assert {"model", "adapters", "limit", "success", "qa"} <= set(report) and report["limit"] == 1
@@ -132,6 +133,26 @@ def test_cli_quick_run_emits_the_sections() -> None:
     assert "base" in report["qa"]["methods"] and report["qa"]["n"] == 1
     base = report["qa"]["methods"]["base"]
     assert {"rouge_l", "cosine", "answers"} <= set(base) and len(base["answers"]) == 1
+    # The shipped LoRA baseline answers the same question on its own model copy, beside the QA adapter.
+    assert list(report["qa"]["methods"]) == ["base", "qa", "qa-lora"] and "missing" not in report["qa"]
+    lora = report["qa"]["methods"]["qa-lora"]
+    assert lora["answers"][0]["question"] == base["answers"][0]["question"] and lora["answers"][0]["answer"]
+
+
+def test_qa_markdown_prints_every_method_under_each_question() -> None:
+    from server.bench.understanding_report import qa_answers, qa_table
+
+    def row(answer: str) -> dict:
+        return {"rouge_l": 0.5, "cosine": 0.25, "seconds": 1.0, "answers": [
+            {"question": "What is B-mode?", "reference": "Brightness mode.", "answer": answer, "rouge_l": 0.5,
+             "cosine": 0.25}]}
+
+    section = {"n": 1, "methods": {"base": row("A grey image."), "qa-lora": row("")},
+               "missing": {"qa-x": "not found"}}
+    text = qa_answers(section)
+    assert text.count("**Q:** What is B-mode?") == 1 and text.count("**Reference:**") == 1
+    assert "**base** (ROUGE-L 0.500, cosine 0.250): A grey image." in text and "**qa-lora**" in text
+    assert "(empty)" in text and "| qa-x | – | – | – | not found |" in qa_table(section)
 
 
 @pytest.mark.parametrize("args, message", [
