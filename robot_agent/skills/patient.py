@@ -19,8 +19,29 @@ from robot_agent.skills.context import SkillContext, SkillError
 POSITION_SETTLE_S = 2.0
 
 
+#: The arm counts as parked (out of the overhead camera's view) within this of its home joints (rad).
+PARKED_TOLERANCE_RAD = 0.05
+
+
+def park_for_camera(ctx: SkillContext) -> bool:
+    """Send the arm home (lifting the probe first if it touches the patient) unless it is already there.
+
+    Why: the camera looks down on the patient past the arm. After a stopped or retracted sweep the arm
+    hovers over the body, its silhouette spoils the localiser's body outline, and every later camera step
+    failed ("the planned liver path leaves the body") until someone homed the arm by hand (fault bench,
+    restart_redis: every run from the 7th on, once the stops had left the arm far enough out). Returns
+    whether it moved.
+    """
+    if float(np.max(np.abs(ctx.world.q - ctx.world.home_q))) <= PARKED_TOLERANCE_RAD:
+        return False
+    ctx.moved(ctx.motion.home())
+    return True
+
+
 def look(ctx: SkillContext) -> tuple[Any, Any, Any]:
-    """Render the overhead RGB-D camera and stream its colour image (the operator sees what it saw)."""
+    """Park the arm, render the overhead RGB-D camera and stream its colour image (the operator sees what
+    it saw)."""
+    park_for_camera(ctx)
     rgb, depth, camera = ctx.render_rgbd()
     if ctx.frames is not None:
         ctx.frames.publish_frame(frame_id=f"{ctx.plan_id}-cam-{ctx.step_index}", source="camera_rgb",

@@ -218,3 +218,20 @@ def test_interrupt_step_holds_until_continue_and_emergency_stop_latches(runner: 
     assert resumed.status == "completed" and resumed.result == {"resumed": False}
     stop = runner.run_call(plan_id, 2, "emergency_stop", {}, guard)
     assert stop.status == "completed" and guard.applied == ["estop"] and stop.result["latched"]
+
+
+def test_a_camera_step_parks_an_arm_left_over_the_patient(runner: SimRunner) -> None:
+    """After a stopped sweep the arm hovers over the body, in the camera's view: the camera steps park it
+    first, so localisation works again (it failed for good before, until the arm was homed by hand)."""
+    plan_id = _fresh(runner)
+    assert runner.run_call(plan_id, 0, "change_probe", {"probe": "curvilinear"}, None).status == "completed"
+    assert runner.run_call(plan_id, 1, "detect_organ", {"organ": "liver"}, None).status == "completed"
+    out = runner.run_call(plan_id, 2, "execute_robot", {}, AbortAfter(400))
+    assert out.status == "interrupted"
+    runner.safe_stop("step 2 interrupted")  # what the agent does: the probe is lifted, the arm stays there
+    assert not runner.world.in_contact()
+    assert np.abs(runner.world.q - runner.world.home_q).max() > 0.3  # over the patient, not parked
+    again = runner.run_call(plan_id + "-2", 0, "detect_organ", {"organ": "liver"}, None)
+    assert again.status == "completed", again.detail
+    assert np.abs(runner.world.q - runner.world.home_q).max() < 0.01
+    assert again.result["localisation_error_m"] < 0.02
