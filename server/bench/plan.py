@@ -32,15 +32,21 @@ from server.bench.plan_methods import (
 from server.llm.base import LLMBackend
 from server.planner.llmeg.checkpoint import PlannerCheckpoint
 from server.planner.llmeg.features import build_features
+from server.planner.llmeg.retrieval import fold_graph
 from server.planner.llmeg.training import TrainConfig, train_llmeg
 from server.planner.metrics import PredictedPlan, exact_chain, score_plans
 from server.planner.samples import PlanDataset, PlanSample, load_plan_dataset, split_validation
 from server.planner.subtasks import decompose, decomposition_prompt, format_steps
+from shared.api_graph import ApiGraph
 
 StepSource = Literal["oracle", "oracle_masked", "llm"]
 LLM_METHODS = ("llm_direct", "llm_llm", "llmeg")
 ALL_METHODS = ("string_match", "llm_direct", "llm_llm", "gnn4taskplan", "llmeg_dfs", "llmeg", "llmeg_aligned",
-               "llmeg_joint", "llmeg_directed", "llmeg_uncalibrated")
+               "llmeg_joint", "llmeg_directed", "llmeg_uncalibrated", "llmeg_retrieval", "llmeg_retrieval_chain",
+               "llmeg_retrieval_graph")
+#: Weight of the training chains' P(next | previous) in ``llmeg_retrieval_chain``'s joint decoder, chosen
+#: among 0, 0.5 and 1 on out-of-fold predictions inside TMDB's training parts (docs/benchmarks.md).
+TRANSITION_WEIGHT = 0.5
 VARIANTS = {
     "llmeg": LLMEGVariant("llmeg", order="llm"),
     "llmeg_dfs": LLMEGVariant("llmeg_dfs", order="dfs"),
@@ -48,6 +54,14 @@ VARIANTS = {
     "llmeg_joint": LLMEGVariant("llmeg_joint", order="joint"),
     "llmeg_directed": LLMEGVariant("llmeg_directed", order="aligned", directed=True),
     "llmeg_uncalibrated": LLMEGVariant("llmeg_uncalibrated", order="aligned", calibrated=False),
+    "llmeg_retrieval": LLMEGVariant("llmeg_retrieval", order="joint", retrieval=True, training_links=True,
+                                    restart_anywhere=True),
+    "llmeg_retrieval_chain": LLMEGVariant("llmeg_retrieval_chain", order="joint", retrieval=True,
+                                          training_links=True, restart_anywhere=True,
+                                          transition_weight=TRANSITION_WEIGHT),
+    # the same without the fold's training links: every link it claims is in the dataset's own graph
+    "llmeg_retrieval_graph": LLMEGVariant("llmeg_retrieval_graph", order="joint", retrieval=True,
+                                          restart_anywhere=True),
 }
 _GENERIC_HEADER = "Break each task into numbered steps; each step is one tool call.\n\n"
 
@@ -56,8 +70,9 @@ class BenchError(ValueError):
     """A benchmark request that cannot run (unknown method, dataset without test ids...)."""
 
 
-def graph_ceiling(dataset: PlanDataset, ids: Sequence[str]) -> float:
-    edges = {(e.source, e.target) for e in dataset.graph.edges}
+def graph_ceiling(dataset: PlanDataset, ids: Sequence[str], graph: ApiGraph | None = None) -> float:
+    """Share of the samples whose true links are all edges of ``graph`` (the dataset's by default)."""
+    edges = {(e.source, e.target) for e in (graph or dataset.graph).edges}
     ok = [all(link in edges for link in dataset.samples[i].links) for i in ids]
     return round(sum(ok) / len(ok), 4) if ok else 0.0
 
@@ -185,6 +200,9 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
         return list(sample.subtasks(masked))
 
     preds: dict[str, list[PredictedPlan]] = {n: [] for n in names}
+    #: The graph each prediction was planned on (a fold's graph may hold its training links).
+    used: dict[str, list[ApiGraph]] = {n: [] for n in names}
+    ceiling_with_links: list[float] = []  # per fold, weighted by its test size
     times: dict[str, float] = {n: 0.0 for n in names}
     fit_s: dict[str, float] = {n: 0.0 for n in names}
     test_samples: list[PlanSample] = []
@@ -195,6 +213,7 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
         for name in TRANSFER_METHODS:
             names.append(name)
             preds[name], times[name], fit_s[name] = [], 0.0, time.perf_counter() - t0
+            used[name] = []
     for train_ids, val_ids, test_ids in folds:
         train, val, test = dataset.take(train_ids), dataset.take(val_ids), dataset.take(test_ids)
         subtasks = [subtasks_of(s) for s in tqdm(test, desc="subtasks", disable=not progress or decomposer is None)]
@@ -202,6 +221,9 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
         # and whichever method ran first would otherwise pay for all of them.
         features.encode(sorted({t for s, sub in zip(test, subtasks) for t in (*sub, s.request)}))
         test_samples.extend(test)
+        if any(VARIANTS[n].training_links for n in names if n in VARIANTS):
+            seen_graph = fold_graph(dataset.graph, [*train, *val])
+            ceiling_with_links.append(graph_ceiling(dataset, test_ids, seen_graph) * len(test_ids))
         methods_here = _make_methods([n for n in names if n not in TRANSFER_METHODS], features, masked, cfg, llm,
                                      progress)
         if source is not None:
@@ -217,11 +239,15 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
             for sample, sub in tqdm(list(zip(test, subtasks)), desc=method.name, disable=not progress, leave=False):
                 preds[method.name].append(method.predict(sample, sub))
             times[method.name] += time.perf_counter() - t1
+            used[method.name] += [getattr(method, "graph", dataset.graph)] * len(test)
     truths = [PredictedPlan(nodes=s.nodes, links=s.links) for s in test_samples]
     n = len(test_samples)
     report: dict[str, Any] = {"dataset": dataset.name, "steps": steps, "n_test": n, "methods": {}}
     for name in names:
-        block = score_plans(preds[name], truths, dataset.graph)
+        block = score_plans(preds[name], truths, dataset.graph, used[name])
+        if any(g is not dataset.graph for g in used[name]):
+            # links the fold's training samples added: in the graph used, outside the dataset's own
+            block["link_outside_dataset_graph"] = score_plans(preds[name], truths, dataset.graph)["link_hallucination"]
         block["ms_per_sample"] = round(times[name] / max(n, 1) * 1e3, 2)
         block["exact_chain"] = round(sum(exact_chain(p, t) for p, t in zip(preds[name], truths)) / max(n, 1), 4)
         block["fit_s"] = round(fit_s[name], 1)
@@ -236,6 +262,8 @@ def run_plan_bench(dataset_path: Path, steps: StepSource = "oracle_masked", meth
                        "exact_chain": round(sum(exact_chain(preds[name][i], truths[i]) for i in idx) / len(idx), 4)}
                 for name in names}}
     report["graph_ceiling"] = graph_ceiling(dataset, [s.id for s in test_samples])
+    if ceiling_with_links:
+        report["graph_ceiling_with_training_links"] = round(sum(ceiling_with_links) / max(n, 1), 4)
     report["settings"] = {"folds": len(folds), "features": features.name, "epochs": cfg.epochs, "lr": cfg.lr,
                           "seed": cfg.seed, "limit": limit}
     return report

@@ -18,10 +18,11 @@ from torch.nn import functional as F
 from torch_geometric.nn import GCNConv
 
 from server.llm.base import LLMBackend
-from server.planner.llmeg.checkpoint import PlannerCheckpoint
+from server.planner.llmeg.checkpoint import PlannerCheckpoint, graph_fingerprint
 from server.planner.llmeg.features import CachedFeatures
 from server.planner.llmeg.model import graph_edge_index
 from server.planner.llmeg.planner import OrderMode, order_selection
+from server.planner.llmeg.retrieval import RetrievalPrior, TransitionPrior, fold_graph
 from server.planner.llmeg.selector import GraphSelector
 from server.planner.llmeg.training import TrainConfig, seed_everything, train_llmeg
 from server.planner.metrics import PredictedPlan
@@ -184,12 +185,24 @@ class GNN4TaskPlanRetriever:
 
 @dataclass(frozen=True)
 class LLMEGVariant:
-    """One way of running a trained LLMEG model."""
+    """One way of running a trained LLMEG model.
+
+    ``retrieval``, ``transition_weight`` and ``training_links`` read the fold's training part (train +
+    validation samples) and nothing else: ``retrieval`` trains and runs the model with the
+    nearest-training-subtask vote (learnt scale); ``transition_weight`` weighs P(next | previous) from the
+    training chains in the joint decoder; ``training_links`` adds the links of the training chains that
+    the graph lacks to the fold's graph. ``restart_anywhere``: the joint decoder may leave a link out
+    (start a new chain, at its penalty) even where a candidate could follow (see ``decode_along_edges``).
+    """
 
     name: str
     order: OrderMode = "llm"
     directed: bool = False
     calibrated: bool = True
+    retrieval: bool = False
+    transition_weight: float = 0.0
+    training_links: bool = False
+    restart_anywhere: bool = False
 
 
 class LLMEGMethod:
@@ -205,8 +218,11 @@ class LLMEGMethod:
         self.init, self.zero_shot = init, zero_shot
 
     def fit(self, graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[PlanSample]) -> None:
-        cfg = replace(self.cfg, directed=self.variant.directed)
-        key = (id(train), cfg, id(self.init), self.zero_shot)
+        seen = [*train, *val]  # the fold's training part: all that the priors and added links may read
+        if self.variant.training_links:
+            graph = fold_graph(graph, seen)
+        cfg = replace(self.cfg, directed=self.variant.directed, retrieval=self.variant.retrieval)
+        key = (id(train), graph_fingerprint(graph), cfg, id(self.init), self.zero_shot)
         if self.zero_shot and self.init is not None:
             self.shared[key] = self.init
         if key not in self.shared:  # variants of one trained model train it once
@@ -216,12 +232,18 @@ class LLMEGMethod:
         self.checkpoint = checkpoint
         self.graph = graph
         threshold = checkpoint.threshold if self.variant.calibrated else 0.5
-        self.selector = GraphSelector(checkpoint.build(), graph, self.features, threshold)
+        retrieval = (RetrievalPrior.from_samples(seen, self.features, graph.names(), cfg.masked_steps)
+                     if self.variant.retrieval else None)
+        self.transition = TransitionPrior.from_samples(seen, graph.names()) if self.variant.transition_weight else None
+        self.selector = GraphSelector(checkpoint.build(), graph, self.features, threshold, retrieval)
 
     def predict(self, sample: PlanSample, subtasks: Sequence[str]) -> PredictedPlan:
         subtasks = list(subtasks) or [sample.request]
         selection = self.selector.select(sample.request, subtasks)
         ordered = order_selection(self.selector, selection, self.variant.order, request=sample.request,
-                                  subtasks=subtasks, llm=self.llm, restart=True)
+                                  subtasks=subtasks, llm=self.llm, restart=True,
+                                  transition=None if self.transition is None else self.transition.log_prob,
+                                  transition_weight=self.variant.transition_weight,
+                                  restart_anywhere=self.variant.restart_anywhere)
         return PredictedPlan(nodes=ordered.nodes, links=ordered.links)
 

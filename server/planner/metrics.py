@@ -54,17 +54,25 @@ def _mean(values: Sequence[float]) -> float:
     return round(sum(values) / len(values), 4) if values else 0.0
 
 
-def score_plans(preds: Sequence[PredictedPlan], truths: Sequence[PredictedPlan], graph: ApiGraph) -> dict[str, float]:
-    """The benchmark's metric block for aligned lists of predictions and ground truths."""
-    if len(preds) != len(truths):
+def score_plans(preds: Sequence[PredictedPlan], truths: Sequence[PredictedPlan], graph: ApiGraph,
+                graphs: Sequence[ApiGraph] | None = None) -> dict[str, float]:
+    """The benchmark's metric block for aligned lists of predictions and ground truths.
+
+    ``graphs``: the graph each prediction was planned on, where that is not ``graph`` (a CV fold's graph
+    with the links its training samples show); hallucination is measured against the graph used.
+    """
+    if len(preds) != len(truths) or (graphs is not None and len(graphs) != len(preds)):
         raise ValueError(f"{len(preds)} predictions for {len(truths)} samples")
-    valid_nodes = set(graph.names())
-    valid_links = {link_key((e.source, e.target)) for e in graph.edges}
+    used = list(graphs) if graphs is not None else [graph] * len(preds)
+    valid: dict[int, tuple[set[str], set[str]]] = {}
+    for g in used:
+        if id(g) not in valid:
+            valid[id(g)] = (set(g.names()), {link_key((e.source, e.target)) for e in g.edges})
     node_f1 = [f1_score(p.nodes, t.nodes) for p, t in zip(preds, truths)]
     link_f1 = [f1_score([link_key(x) for x in p.links], [link_key(x) for x in t.links])
                for p, t in zip(preds, truths) if t.links]
-    node_h = [hallucination(p.nodes, valid_nodes) for p in preds]
-    link_h = [hallucination([link_key(x) for x in p.links], valid_links) for p in preds]
+    node_h = [hallucination(p.nodes, valid[id(g)][0]) for p, g in zip(preds, used)]
+    link_h = [hallucination([link_key(x) for x in p.links], valid[id(g)][1]) for p, g in zip(preds, used)]
     return {
         "node_f1": _mean(node_f1),
         "link_f1": _mean(link_f1),

@@ -61,12 +61,15 @@ def test_dfs_variant_only_uses_graph_edges(case: tuple[ApiGraph, list[str], int]
 
 
 @settings(max_examples=300, deadline=None)
-@given(graphs_and_selections(), st.integers(1, 6))
-def test_joint_decoding_only_uses_graph_edges(case: tuple[ApiGraph, list[str], int], n_subtasks: int) -> None:
+@given(graphs_and_selections(), st.integers(1, 6), st.booleans(), st.floats(0.0, 2.0))
+def test_joint_decoding_only_uses_graph_edges(case: tuple[ApiGraph, list[str], int], n_subtasks: int,
+                                              restart_anywhere: bool, transition_weight: float) -> None:
     graph, _, seed = case
     rng = random.Random(seed)
     scores = [{v: rng.uniform(-10, 0) for v in graph.names()} for _ in range(n_subtasks)]
-    out = decode_along_edges(scores, graph, top_k=3)
+    prior = {(a, b): rng.uniform(-5, 0) for a in [None, *graph.names()] for b in graph.names()}
+    out = decode_along_edges(scores, graph, top_k=3, restart_anywhere=restart_anywhere,
+                             transition=lambda a, b: prior[(a, b)], transition_weight=transition_weight)
     _check(graph, graph.names(), out.nodes, out.links)
     assert 1 <= len(out.nodes) <= n_subtasks
 

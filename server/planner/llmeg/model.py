@@ -52,6 +52,10 @@ class LLMEGConfig:
     #: cannot be learnt from scratch and the model overfits (validation accuracy 0.125 on fold 0); the
     #: similarity the encoder already knows is a prior the rest of the network refines.
     text_prior: bool = True
+    #: Add a learnt multiple of log p_ret(v | subtask), the vote of the nearest training subtasks
+    #: (``retrieval.RetrievalPrior``), to each logit. Beyond the paper; for small datasets whose training
+    #: subtasks paraphrase the test ones (TMDB). The caller supplies the vote; without it the term is off.
+    retrieval_prior: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -142,6 +146,10 @@ class LLMEG(nn.Module):
             # a 73-sample fold from overfitting.
             nn.init.zeros_(self.decoder.head[-1].weight)
             nn.init.zeros_(self.decoder.head[-1].bias)
+        self.retrieval_scale = None
+        if cfg.retrieval_prior:
+            # Starts at 1 (the vote's log-probability as it is); training sets how far to trust it.
+            self.retrieval_scale = nn.Parameter(torch.tensor(1.0))
 
     def vertex_embeddings(self, x: torch.Tensor, edge_index: torch.Tensor) -> torch.Tensor:
         """eta e_g (N, proj_dim), followed by the vertices' normalised text vectors when ``text_prior`` is on.
@@ -153,8 +161,12 @@ class LLMEG(nn.Module):
             return projected
         return torch.cat([projected, nn.functional.normalize(x, dim=-1)], dim=-1)
 
-    def step_logits(self, vertices: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        """Selection logits of every vertex for every subtask: steps (..., D) → (..., N)."""
+    def step_logits(self, vertices: torch.Tensor, steps: torch.Tensor,
+                    retrieval: torch.Tensor | None = None) -> torch.Tensor:
+        """Selection logits of every vertex for every subtask: steps (..., D) → (..., N).
+
+        ``retrieval`` (..., N): log p_ret of each vertex for each subtask, used when ``retrieval_prior``.
+        """
         projected = vertices[:, :self.cfg.proj_dim]
         logits = self.decoder(projected, self.step_proj(steps))
         if self.prior_scale is not None:
@@ -163,10 +175,13 @@ class LLMEG(nn.Module):
             subtask = nn.functional.normalize(steps[..., :d], dim=-1) @ text.T
             request = nn.functional.normalize(steps[..., d:], dim=-1) @ text.T
             logits = logits + self.prior_scale[0] * subtask + self.prior_scale[1] * request + self.prior_bias
+        if self.retrieval_scale is not None and retrieval is not None:
+            logits = logits + self.retrieval_scale * retrieval
         return logits
 
-    def forward(self, x: torch.Tensor, edge_index: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
-        return self.step_logits(self.vertex_embeddings(x, edge_index), steps)
+    def forward(self, x: torch.Tensor, edge_index: torch.Tensor, steps: torch.Tensor,
+                retrieval: torch.Tensor | None = None) -> torch.Tensor:
+        return self.step_logits(self.vertex_embeddings(x, edge_index), steps, retrieval)
 
 
 def request_logits(step_logits: torch.Tensor, owner: torch.Tensor, n_requests: int) -> torch.Tensor:

@@ -24,6 +24,8 @@ from shared.api_graph import ApiGraph
 
 #: log-scores of ``candidates`` as the next vertex after ``path`` (position ``len(path)``).
 CandidateScorer = Callable[[Sequence[str], Sequence[str]], Sequence[float]]
+#: log P(next | previous), previous None at a chain's start (e.g. ``retrieval.TransitionPrior.log_prob``).
+TransitionScore = Callable[[str | None, str], float]
 
 
 @dataclass(frozen=True)
@@ -137,7 +139,8 @@ def combined_scorer(parts: Sequence[tuple[float, CandidateScorer]]) -> Candidate
 
 
 def decode_along_edges(step_scores: Sequence[Mapping[str, float]], graph: ApiGraph, *, beam_width: int = 4,
-                       top_k: int = 5, restart_penalty: float = 2.0) -> OrderedPlan:
+                       top_k: int = 5, restart_penalty: float = 2.0, transition: TransitionScore | None = None,
+                       transition_weight: float = 0.0, restart_anywhere: bool = False) -> OrderedPlan:
     """Choose and order together: one API per subtask, each next one a graph successor of the last.
 
     ``step_scores[k]`` holds log p(v | subtask k) for (at least) the top candidates. At subtask k the
@@ -146,7 +149,21 @@ def decode_along_edges(step_scores: Sequence[Mapping[str, float]], graph: ApiGra
     subtask whose best API cannot follow the previous step takes its best one that can — the graph
     corrects the selector — and every link is still a graph edge. Consecutive subtasks that choose
     the same API are one step.
+
+    ``transition``: a prior on which API follows which (from training chains), added with
+    ``transition_weight`` to each new step's score (the chain's first step scores against ``None``), so
+    of two APIs a subtask finds alike the one that usually follows the previous step wins.
+
+    ``restart_anywhere``: a subtask's unlinked candidates compete too, at ``restart_penalty``, even when
+    some candidate is linked. On a dense graph (TMDB: 979 edges over 46 APIs) some top-5 candidate almost
+    always has an edge from the last step, so without this a true link missing from the graph forces a
+    wrong API; with it the selector can keep a clearly better API and leave the link out (no link is
+    claimed, so the plan still holds only graph links). For benchmarks on foreign graphs, not robot plans.
     """
+
+    def prior(last: str | None, vertex: str) -> float:
+        return transition_weight * transition(last, vertex) if transition is not None and transition_weight else 0.0
+
     beams: list[_Beam] = [_Beam()]
     for scores in step_scores:
         ranked = sorted(scores, key=scores.__getitem__, reverse=True)[:top_k]
@@ -158,13 +175,19 @@ def decode_along_edges(step_scores: Sequence[Mapping[str, float]], graph: ApiGra
                 grown.append(_Beam(beam.path, beam.links, beam.score + scores[last]))
             following = set(graph.successors(last)) if last is not None else set()
             linked = [v for v in ranked if v in following and v not in beam.path]
-            if linked:
+            if linked and restart_anywhere:
+                for v in (v for v in ranked if v not in beam.path):
+                    joined = v in following
+                    grown.append(_Beam(beam.path + [v], beam.links + ([(last, v)] if joined else []),
+                                       beam.score + scores[v] + prior(last, v) - (0.0 if joined else restart_penalty)))
+            elif linked:
                 for v in linked:
-                    grown.append(_Beam(beam.path + [v], beam.links + [(last, v)], beam.score + scores[v]))
+                    grown.append(_Beam(beam.path + [v], beam.links + [(last, v)],
+                                       beam.score + scores[v] + prior(last, v)))
             else:
                 penalty = restart_penalty if last is not None else 0.0
                 for v in (v for v in ranked if v not in beam.path):
-                    grown.append(_Beam(beam.path + [v], beam.links, beam.score + scores[v] - penalty))
+                    grown.append(_Beam(beam.path + [v], beam.links, beam.score + scores[v] - penalty + prior(last, v)))
         beams = sorted(grown, key=lambda b: b.score, reverse=True)[:beam_width] or beams
     best = beams[0]
     return OrderedPlan(nodes=tuple(best.path), links=tuple(best.links))

@@ -23,6 +23,7 @@ from server.planner.llmeg.features import CachedFeatures
 from server.planner.llmeg.order import (
     CandidateScorer,
     OrderedPlan,
+    TransitionScore,
     alignment_scorer,
     combined_scorer,
     decode_along_edges,
@@ -68,17 +69,21 @@ def llm_order_scorer(llm: LLMBackend, request: str, subtasks: Sequence[str]) -> 
 
 def order_selection(selector: GraphSelector, selection: Selection, mode: OrderMode, *, request: str,
                     subtasks: Sequence[str], llm: LLMBackend | None, beam_width: int = 3,
-                    restart: bool = False) -> OrderedPlan:
+                    restart: bool = False, transition: TransitionScore | None = None,
+                    transition_weight: float = 0.0, restart_anywhere: bool = False) -> OrderedPlan:
     """The selected APIs as a chain inside the graph, by the ordering ``mode`` names.
 
     - ``dfs``: the paper's "w/o subgraph" walk, most probable first;
     - ``aligned``: the subgraph generator scored by the selector's subtask alignment;
     - ``llm``: the same, plus the LLM's score for each allowed next API (needs ``llm``);
-    - ``joint``: one API per subtask, chosen and ordered together along edges (ignores the set).
+    - ``joint``: one API per subtask, chosen and ordered together along edges (ignores the set); with
+      ``transition``, a weighted prior on which API follows which joins the score; ``restart_anywhere``
+      lets a subtask start a new chain even when one of its candidates could follow (benchmarks only).
     """
     graph = selector.graph
     if mode == "joint":
-        return decode_along_edges(selector.step_top_log_probs(selection, JOINT_TOP_K), graph)
+        return decode_along_edges(selector.step_top_log_probs(selection, JOINT_TOP_K), graph, transition=transition,
+                                  transition_weight=transition_weight, restart_anywhere=restart and restart_anywhere)
     if mode == "dfs":
         return dfs_order(selection.selected, graph, dict(zip(selector.names, selection.request_probs().tolist())))
     scorer = alignment_scorer(selector.step_log_probs(selection))

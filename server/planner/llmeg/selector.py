@@ -10,6 +10,7 @@ import torch
 
 from server.planner.llmeg.features import CachedFeatures, vertex_text
 from server.planner.llmeg.model import LLMEG, graph_edge_index
+from server.planner.llmeg.retrieval import RetrievalPrior
 from shared.api_graph import ApiGraph
 
 
@@ -51,10 +52,15 @@ def select_vertices(probs: torch.Tensor, names: Sequence[str], threshold: float)
 
 
 class GraphSelector:
-    """A model bound to one graph: e_g is computed once here, so each request runs the decoder only."""
+    """A model bound to one graph: e_g is computed once here, so each request runs the decoder only.
 
-    def __init__(self, model: LLMEG, graph: ApiGraph, features: CachedFeatures, threshold: float) -> None:
+    ``retrieval``: the training subtasks a ``retrieval_prior`` model adds the vote of (ignored otherwise).
+    """
+
+    def __init__(self, model: LLMEG, graph: ApiGraph, features: CachedFeatures, threshold: float,
+                 retrieval: RetrievalPrior | None = None) -> None:
         self.model = model.eval()
+        self.retrieval = retrieval if model.cfg.retrieval_prior else None
         self.graph = graph
         self.features = features
         self.threshold = threshold
@@ -69,10 +75,19 @@ class GraphSelector:
         with torch.inference_mode():
             self.vertices = model.vertex_embeddings(vertex_inputs(features, graph), edge_index)
 
-    def probs_from_inputs(self, steps: torch.Tensor) -> torch.Tensor:
-        """(S, N) probabilities from precomputed e_w rows (the part the 2 ms budget covers)."""
+    def probs_from_inputs(self, steps: torch.Tensor, votes: torch.Tensor | None = None) -> torch.Tensor:
+        """(S, N) probabilities from precomputed e_w rows (the part the 2 ms budget covers).
+
+        ``votes``: the retrieval prior's (S, N) log-probabilities, for a model that reads them.
+        """
         with torch.inference_mode():
-            return torch.sigmoid(self.model.step_logits(self.vertices, steps))
+            return torch.sigmoid(self.model.step_logits(self.vertices, steps, votes))
+
+    def retrieval_votes(self, subtasks: Sequence[str]) -> torch.Tensor | None:
+        """The retrieval prior's log p_ret per subtask, or None without one."""
+        if self.retrieval is None:
+            return None
+        return self.retrieval.log_probs(self.retrieval.encode(self.features, subtasks, remember=False))
 
     def mentioned(self, subtask: str) -> list[int]:
         """Vertices the subtask names verbatim ("Call flight_search to ...")."""
@@ -89,7 +104,7 @@ class GraphSelector:
         subtasks = list(subtasks) or [request]
         if inputs is None:
             inputs = step_inputs(self.features, request, subtasks, remember=False)
-        probs = self.probs_from_inputs(inputs).clone()
+        probs = self.probs_from_inputs(inputs, self.retrieval_votes(subtasks)).clone()
         for row, subtask in enumerate(subtasks):
             for vertex in self.mentioned(subtask):
                 probs[row, vertex] = 1.0

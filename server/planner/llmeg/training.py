@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from server.planner.llmeg.checkpoint import PlannerCheckpoint, graph_fingerprint
 from server.planner.llmeg.features import CachedFeatures
 from server.planner.llmeg.model import LLMEG, Interaction, LLMEGConfig, graph_edge_index, request_logits
+from server.planner.llmeg.retrieval import RetrievalPrior
 from server.planner.llmeg.selector import step_inputs, vertex_inputs
 from server.planner.samples import PlanSample
 from shared.api_graph import ApiGraph
@@ -54,6 +55,9 @@ class TrainConfig:
     interaction: Interaction = "concat+product"
     hidden: int = 256
     dropout: float = 0.1
+    #: Add the nearest-training-subtask vote to the logits with a learnt scale (LLMEGConfig.retrieval_prior).
+    #: Each training sample's vote leaves its own subtasks out, so the scale learnt is the test-time one.
+    retrieval: bool = False
 
 
 @dataclass
@@ -65,6 +69,7 @@ class EncodedSamples:
     step_target: torch.Tensor  # (T,) vertex index of the subtask's tool, -1 where not aligned
     set_target: torch.Tensor  # (B, N) multi-hot tool set
     offsets: torch.Tensor  # (B + 1,) where each request's subtasks start in the packed rows
+    retrieval: torch.Tensor | None = None  # (T, N) log p_ret of every vertex per subtask, when used
 
     def __len__(self) -> int:
         return self.set_target.shape[0]
@@ -74,7 +79,9 @@ class EncodedSamples:
         counts = (self.offsets[index + 1] - self.offsets[index])
         owner = torch.repeat_interleave(torch.arange(len(index)), counts)
         offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
-        return EncodedSamples(self.steps[rows], owner, self.step_target[rows], self.set_target[index], offsets)
+        retrieval = None if self.retrieval is None else self.retrieval[rows]
+        return EncodedSamples(self.steps[rows], owner, self.step_target[rows], self.set_target[index], offsets,
+                              retrieval)
 
 
 def seed_everything(seed: int) -> None:
@@ -84,8 +91,13 @@ def seed_everything(seed: int) -> None:
 
 
 def encode_samples(features: CachedFeatures, graph: ApiGraph, samples: Sequence[PlanSample],
-                   masked: bool, subtasks: Callable[[PlanSample], Sequence[str]] | None = None) -> EncodedSamples:
-    """Embed every sample's subtasks (and request) once; the cache makes repeats free."""
+                   masked: bool, subtasks: Callable[[PlanSample], Sequence[str]] | None = None,
+                   retrieval: RetrievalPrior | None = None, leave_own_out: bool = False) -> EncodedSamples:
+    """Embed every sample's subtasks (and request) once; the cache makes repeats free.
+
+    ``retrieval``: also the vote of its memory per subtask; ``leave_own_out`` when ``samples`` are the
+    ones the memory was built from (in the same order), so no subtask votes for itself.
+    """
     index = {n: i for i, n in enumerate(graph.names())}
     pick = subtasks or (lambda s: s.subtasks(masked))
     texts = sorted({t for s in samples for t in (*pick(s), s.request)})
@@ -102,7 +114,12 @@ def encode_samples(features: CachedFeatures, graph: ApiGraph, samples: Sequence[
         targets.append(torch.tensor(known) if aligned else torch.full((len(steps),), -1, dtype=torch.long))
     counts = torch.tensor([r.shape[0] for r in rows])
     offsets = torch.cat([torch.zeros(1, dtype=torch.long), counts.cumsum(0)])
-    return EncodedSamples(torch.cat(rows), torch.cat(owners), torch.cat(targets).long(), set_target, offsets)
+    owner = torch.cat(owners)
+    votes = None
+    if retrieval is not None:
+        texts = [t for s in samples for t in (list(pick(s)) or [s.request])]
+        votes = retrieval.log_probs(retrieval.encode(features, texts), exclude=owner if leave_own_out else None)
+    return EncodedSamples(torch.cat(rows), owner, torch.cat(targets).long(), set_target, offsets, votes)
 
 
 def loss_fn(step_logits: torch.Tensor, data: EncodedSamples) -> torch.Tensor:
@@ -139,8 +156,10 @@ def predict_step_probs(model: LLMEG, x: torch.Tensor, edge_index: torch.Tensor, 
     model.eval()
     with torch.inference_mode():
         vertices = model.vertex_embeddings(x, edge_index)
-        return torch.cat([torch.sigmoid(model.step_logits(vertices, data.steps[i:i + batch_size]))
-                          for i in range(0, data.steps.shape[0], batch_size)])
+        return torch.cat([torch.sigmoid(model.step_logits(
+            vertices, data.steps[i:i + batch_size],
+            None if data.retrieval is None else data.retrieval[i:i + batch_size]))
+            for i in range(0, data.steps.shape[0], batch_size)])
 
 
 def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[PlanSample], features: CachedFeatures,
@@ -160,11 +179,13 @@ def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[Plan
     names = graph.names()
     index = {n: i for i, n in enumerate(names)}
     x = vertex_inputs(features, graph)
-    train_data = encode_samples(features, graph, train, cfg.masked_steps)
-    val_data = encode_samples(features, graph, val or train, cfg.masked_steps)
+    prior = RetrievalPrior.from_samples(train, features, names, cfg.masked_steps) if cfg.retrieval else None
+    train_data = encode_samples(features, graph, train, cfg.masked_steps, retrieval=prior, leave_own_out=True)
+    val_data = encode_samples(features, graph, val or train, cfg.masked_steps, retrieval=prior,
+                              leave_own_out=not val)
     config = LLMEGConfig(vertex_dim=x.shape[1], step_dim=train_data.steps.shape[-1], graph_hidden=cfg.hidden,
                          graph_dim=cfg.hidden, proj_dim=cfg.hidden, dropout=cfg.dropout,
-                         directed=cfg.directed, interaction=cfg.interaction)
+                         directed=cfg.directed, interaction=cfg.interaction, retrieval_prior=cfg.retrieval)
     edge_index = graph_edge_index([(index[e.source], index[e.target]) for e in graph.edges], len(names),
                                   directed=cfg.directed)
     if init is not None:
@@ -186,7 +207,7 @@ def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[Plan
         total, batches = 0.0, 0
         for batch_index in torch.randperm(len(train_data), generator=generator).split(cfg.batch_size):
             batch = train_data.batch(batch_index)
-            loss = loss_fn(model(x, edge_index, batch.steps), batch)
+            loss = loss_fn(model(x, edge_index, batch.steps, batch.retrieval), batch)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -206,6 +227,8 @@ def train_llmeg(graph: ApiGraph, train: Sequence[PlanSample], val: Sequence[Plan
     val_acc, threshold, best_epoch, state = best
     metrics = {"best_epoch": best_epoch, "val_accuracy": round(val_acc, 4), "threshold": threshold,
                "n_train": len(train), "n_val": len(val), "train_config": asdict(cfg), "history": history}
+    if "retrieval_scale" in state:
+        metrics["retrieval_scale"] = round(float(state["retrieval_scale"]), 4)
     if not math.isfinite(val_acc):
         raise RuntimeError("training diverged")
     return PlannerCheckpoint(config=config, state_dict=state, features=feature_source, feature_name=features.name,
