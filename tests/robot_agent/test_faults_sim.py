@@ -35,3 +35,13 @@ def test_cli_refuses_a_fault_the_sim_runner_does_not_run() -> None:
     assert result.exit_code == 2 and "server_heartbeat_loss" in result.output
     result = CliRunner().invoke(cli_app, ["bench", "faults", "--runner", "mujoco", "--json"])
     assert result.exit_code == 2
+
+
+def test_a_paused_agent_trips_latches_and_runs_again_only_after_an_operator_reset(redis_url: str) -> None:
+    """Two SIGSTOPs in contact: each trips the watchdog and latches the robot; the second run can only
+    start because the bench acknowledged the first trip as a named operator (audited)."""
+    report = faults_sim.run_sim_fault("pause_agent", 2, seed=5, redis_url=redis_url)
+    assert report["failures"] == [] and report["plans_lost"] == 0 and report["steps_executed_twice"] == 0
+    assert report["outcomes"] == {"failed": 2} and report["pauses_not_tripped"] == 0
+    assert report["latch_resets"] == 1  # before run 1, none before run 0
+    assert report["max_contact_force_n"] < report["force_ceiling_n"]
