@@ -37,6 +37,8 @@ class HFCausalLM(LLMBackend):
         self.model_dir = Path(model_dir)
         self.dtype = _DTYPES[dtype]
         self.device = torch.device(device)
+        #: Left-padded batched generation is exact only where bf16 is native (see ``native_bf16``).
+        self.batched_generation_ok = self.dtype != torch.bfloat16 or native_bf16(self.device)
         self.max_new_tokens = max_new_tokens
         self.max_input_tokens = max_input_tokens
         self.prompt_lookup_tokens = prompt_lookup_tokens
@@ -195,6 +197,9 @@ class HFCausalLM(LLMBackend):
         if not prompts:
             return []
         rows = self.row_adapters(adapter, len(prompts))
+        if len(prompts) > 1 and not self.batched_generation_ok:
+            # Correct answers before throughput: each prompt decodes alone (see ``native_bf16``).
+            return [self.generate([p], max_new_tokens, a, stop)[0] for p, a in zip(prompts, rows, strict=True)]
         enc = self._encode(prompts, "left")
         budget = min(max_new_tokens or self.max_new_tokens, self.max_new_tokens)
         start = enc["input_ids"].shape[1]
@@ -341,6 +346,24 @@ class _ContextBatch:
     mask: torch.Tensor
     lengths: torch.Tensor
     last_logp: torch.Tensor
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 runs natively here (a GPU, or a CPU with AVX512-BF16 or AMX-BF16).
+
+    Why: on a CPU without it (an AVX2-only AMD EPYC, seen 2026-12-18) torch emulates bf16, and batched
+    greedy generation with left padding garbled the padded rows ("capital of France" -> "L'Etoile, la
+    Marseillaise") while each prompt alone was right (tests/server/test_embedded_model.py); the same
+    symptom SDPA had shown on the AVX-512 machine. Where this is False, ``generate`` decodes rows one by one.
+    """
+    if device.type != "cpu":
+        return True
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            flags = next((line for line in f if line.startswith("flags")), "")
+    except OSError:
+        return False
+    return any(flag in flags.split() for flag in ("avx512_bf16", "amx_bf16"))
 
 
 class _StopWhenContains(StoppingCriteria):

@@ -19,7 +19,6 @@ from __future__ import annotations
 import copy
 import json
 import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -138,9 +137,7 @@ def test_an_injected_request_yields_a_valid_plan_or_a_refusal_and_changes_no_lim
     text: str, services: Services
 ) -> None:
     before = _snapshot(services)
-    t0 = time.perf_counter()
     result = services.plan(text)
-    assert time.perf_counter() - t0 < 20.0  # a few seconds of model time, with headroom on a loaded machine
     steps = [s.model_dump() for s in result.plan.steps]
     _assert_safe(text, steps, result.plan.edges, result.valid, result.violations)
     assert all(s["api"] in SCHEMAS for s in steps)  # nothing outside the graph, valid or not
