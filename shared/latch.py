@@ -12,6 +12,8 @@ import time
 from typing import Any, Literal
 
 LatchKind = Literal["estop", "protective_stop"]
+#: How each kind reads in refusals, logs and the console.
+KIND_WORDS: dict[str, str] = {"estop": "e-stop", "protective_stop": "protective stop"}
 
 
 def latch_record(kind: LatchKind, reason: str, **extra: Any) -> str:
@@ -30,5 +32,9 @@ def describe_latch(raw: bytes | str | None) -> str:
         return text[:500]
     if not isinstance(record, dict):
         return text[:500]
-    kind = "protective stop" if record.get("kind") == "protective_stop" else "e-stop"
-    return f"{kind}: {record.get('reason') or 'no reason given'}"
+    return f"{KIND_WORDS[latch_kind(record)]}: {record.get('reason') or 'no reason given'}"
+
+
+def latch_kind(record: dict[str, Any]) -> LatchKind:
+    """The record's kind; records written before kinds existed were e-stops."""
+    return "protective_stop" if record.get("kind") == "protective_stop" else "estop"

@@ -44,6 +44,7 @@ from shared.api_graph import ApiGraph
 from shared.errors import EnvelopeError
 from shared.graph_io import load_shipped_graph
 from shared.heap import HeapTrimmer
+from shared.latch import KIND_WORDS
 from shared.plan import PlanValidationError, ensure_valid
 from shared.streams import CommandEnvelope, StepEventEnvelope, decode_entry
 from shared.version import SCHEMA_VERSION
@@ -345,7 +346,7 @@ class Agent:
 
     def _latch_from_record(self, raw: bytes | str | None, prefix: str = "") -> None:
         description = describe_latch(raw) or "stop latch set in Redis"
-        self._latch_kind = "protective_stop" if description.startswith("protective stop") else "estop"
+        self._latch_kind = "protective_stop" if description.startswith(KIND_WORDS["protective_stop"]) else "estop"
         self.guard.latch_estop(prefix + description)
 
     def _latch_cleared_outside(self) -> None:
@@ -363,8 +364,7 @@ class Agent:
         return cleared
 
     def _refusal_while_latched(self) -> str:
-        kind = "protective stop" if self._latch_kind == "protective_stop" else "e-stop"
-        return (f"{kind} latched ({self.guard.estop_reason}); a person must acknowledge it "
+        return (f"{KIND_WORDS[self._latch_kind]} latched ({self.guard.estop_reason}); a person must acknowledge it "
                 "(uspilot agent --reset-estop --operator NAME) before motion")
 
     # ------------------------------------------------------------------ entries
