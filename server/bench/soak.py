@@ -428,16 +428,24 @@ def stream_figures(samples: list[dict[str, Any]], bounded: dict[str, int], appen
 
 
 def latency_windows(chunks: list[LoadChunk], window_s: float, t_end: float) -> list[dict[str, Any]]:
-    """Per window of ``window_s`` (by each request's start): count, errors, p50/p95/p99 per endpoint."""
-    n_windows = max(1, int(-(-t_end // window_s)))
+    """Per window of ``window_s`` (by each request's start): count, errors, p50/p95/p99 per endpoint.
+
+    The count is rounded, not ceiled: the caller often picks ``window_s = t_end / k``, the float quotient can
+    land a hair above ``k``, and a ceiling then adds an empty, zero-width window. So a remainder under half a
+    window folds into the last window, a larger one is a window of its own; the last window runs to ``t_end``
+    and is open-ended, so a request that started at (or just after) ``t_end`` is still counted.
+    """
+    n_windows = max(1, int(t_end / window_s + 0.5))
     windows: list[dict[str, Any]] = []
     for w in range(n_windows):
-        lo, hi = w * window_s, (w + 1) * window_s
-        row: dict[str, Any] = {"t0_s": round(lo, 1), "t1_s": round(min(hi, t_end), 1), "endpoints": {}}
+        last = w == n_windows - 1
+        lo, hi = w * window_s, (t_end if last else (w + 1) * window_s)
+        row: dict[str, Any] = {"t0_s": round(lo, 1), "t1_s": round(hi, 1), "endpoints": {}}
         by_ep: dict[str, list[Sample]] = {}
         for c in chunks:
             for s in c.samples:
-                if lo <= c.t0_s + s.start_s < hi:
+                start = c.t0_s + s.start_s
+                if lo <= start and (last or start < hi):
                     by_ep.setdefault(c.endpoint, []).append(s)
         for ep, ss in sorted(by_ep.items()):
             summ = summarize([s.latency_ms for s in ss if s.ok])

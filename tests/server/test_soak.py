@@ -134,6 +134,22 @@ def test_slope_and_latency_windows() -> None:
     assert second["count"] == 2 and second["p50_ms"] == 200.0 and second["errors"] == 0
 
 
+@pytest.mark.parametrize("t_end", [31.98, 32.04, 7.3, 60.2, 3600.7])
+def test_latency_windows_never_add_a_zero_width_window(t_end: float) -> None:
+    """The soak splits its run into ``t_end / 6`` windows; a float quotient a hair above 6 once gave a 7th
+    window of no width (CI, stop 14). Windows must tile [0, t_end] with positive widths, and a request that
+    started at the very end is still counted."""
+    late = Sample(ok=True, status=200, latency_ms=5.0, start_s=t_end, end_s=t_end + 0.005, error=None)
+    windows = latency_windows([LoadChunk(0.0, "route", [late])], t_end / 6, t_end)
+    assert len(windows) == 6
+    assert all(w["t1_s"] > w["t0_s"] for w in windows)
+    assert windows[0]["t0_s"] == 0.0 and windows[-1]["t1_s"] == round(t_end, 1)
+    assert [w["t0_s"] for w in windows[1:]] == [w["t1_s"] for w in windows[:-1]]
+    assert windows[-1]["endpoints"]["route"]["count"] == 1
+    assert latency_windows([], 60.0, 90.0)[-1]["t0_s"] == 60.0  # a half-window remainder is its own window
+    assert len(latency_windows([], 60.0, 80.0)) == 1  # a shorter one folds into the last
+
+
 def test_the_scan_plan_gets_return_home_once_and_stays_valid_on_the_graph() -> None:
     from shared import load_shipped_graph
     from shared.plan import Plan, validate_plan
