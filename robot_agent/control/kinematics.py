@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict
@@ -93,10 +94,15 @@ def dls_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
 
 
 def quat_wxyz(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix to a unit quaternion (w, x, y, z), w >= 0."""
-    qx, qy, qz, qw = pin.Quaternion(np.asarray(R, dtype=float)).coeffs()
-    q = np.array([qw, qx, qy, qz])
-    return q if qw >= 0 else -q
+    """Rotation matrix to a unit quaternion (w, x, y, z), w >= 0.
+
+    MuJoCo's ``mju_mat2Quat``, not ``pin.Quaternion(R)``: eigenpy 3.13's Quaternion-from-matrix
+    constructor leaks the converted 3x3 matrix (~80 bytes a call). The sim calls this every control
+    cycle, so it was the agent's ~1.2 MB a scan that no heap trim gave back (found with heaptrack).
+    """
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).reshape(9))
+    return q if q[0] >= 0 else -q
 
 
 class ArmKinematics:

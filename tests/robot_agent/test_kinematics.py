@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from robot_agent.control.kinematics import ArmKinematics, probe_orientation, quat_wxyz, rotation_error
@@ -51,6 +52,24 @@ def test_probe_orientation_is_normal_and_orthonormal() -> None:
     assert R[0, 0] > 0.9  # x kept along the requested tangent
     assert np.linalg.norm(rotation_error(R, R)) < 1e-12
     assert np.linalg.norm(quat_wxyz(R)) == pytest.approx(1.0)
+
+
+def test_quat_wxyz_matches_pinocchio_and_keeps_w_non_negative() -> None:
+    """The quaternion comes from MuJoCo (pinocchio's constructor leaks); it must agree with pinocchio's up
+    to sign, rotate like the matrix, and keep w >= 0, including rotations near 180 degrees."""
+    rng = np.random.default_rng(7)
+    axes = rng.normal(size=(200, 3))
+    angles = np.concatenate([rng.uniform(0, np.pi, 190), np.full(10, np.pi - 1e-9)])
+    for axis, angle in zip(axes, angles):
+        R = pin.exp3(axis / np.linalg.norm(axis) * angle)
+        q = quat_wxyz(R)
+        qx, qy, qz, qw = pin.Quaternion(R).coeffs()
+        ref = np.array([qw, qx, qy, qz])
+        assert q[0] >= 0 and np.linalg.norm(q) == pytest.approx(1.0)
+        assert min(np.abs(q - ref).max(), np.abs(q + ref).max()) < 1e-9
+        back = np.empty(9)
+        mujoco.mju_quat2Mat(back, q)
+        assert np.abs(back.reshape(3, 3) - R).max() < 1e-9
 
 
 @pytest.mark.parametrize("o", ORGANS, ids=lambda o: o.key)
