@@ -1,4 +1,4 @@
-"""The robot PC's commands, mounted into ``uspilot``: ``agent``, ``sim scan``, ``bench control|redis|faults``.
+"""The robot PC's commands, mounted into ``uspilot``: ``agent``, ``sim scan``, ``bench control|redis|faults|agent-memory``.
 
 Imports stay inside the commands so ``uspilot --help`` (and the server's commands) never load MuJoCo.
 """
@@ -129,6 +129,33 @@ def bench_control(
     if out:
         out.write_text(json.dumps(report, indent=2) + "\n")
     _emit(report)
+
+
+def bench_agent_memory(
+    organ: Annotated[str, typer.Option(help="The organ whose full examination repeats.")] = "thyroid",
+    scans: Annotated[int, typer.Option(min=3, help="Examinations to run on one runner.")] = 12,
+    warmup: Annotated[int, typer.Option(min=1, help="Scans before the slope is fitted.")] = 3,
+    max_mb_per_scan: Annotated[float, typer.Option(help="Exit 1 when RSS grows faster than this (MB a scan).")]
+    = 0.25,
+    as_json: Annotated[bool, typer.Option("--json", help="Print only the JSON object.")] = False,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """The robot agent's RSS from scan to scan on the sim cell, heap trimmed: growth per scan, per API."""
+    from robot_agent.bench_memory import run_memory_bench
+
+    name = _organ_or_fail(organ)
+    if scans < warmup + 2:
+        _fail(f"--scans must be at least --warmup + 2 ({warmup + 2}) to fit a slope")
+    report = run_memory_bench(name, scans, warmup, progress=not as_json)
+    report["max_mb_per_scan"] = max_mb_per_scan
+    slope = report["growth_mb_per_scan"]
+    report["within_bound"] = slope is not None and slope <= max_mb_per_scan
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
+    if not report["within_bound"]:
+        typer.echo(f"uspilot: the agent grew {slope} MB a scan, above {max_mb_per_scan}", err=True)
+        raise typer.Exit(1)
 
 
 def bench_redis(

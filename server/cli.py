@@ -40,6 +40,7 @@ app.add_typer(robot_cli.sim_app, name="sim")
 bench_app.command("control")(robot_cli.bench_control)
 bench_app.command("redis")(robot_cli.bench_redis)
 bench_app.command("faults")(robot_cli.bench_faults)
+bench_app.command("agent-memory")(robot_cli.bench_agent_memory)
 from server.bench import soak_cli  # light; the soak itself is imported lazily
 
 bench_app.command("soak")(soak_cli.bench_soak)

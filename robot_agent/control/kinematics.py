@@ -14,7 +14,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict
@@ -94,14 +93,32 @@ def dls_step(J: np.ndarray, err: np.ndarray, damping: float) -> np.ndarray:
 
 
 def quat_wxyz(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix to a unit quaternion (w, x, y, z), w >= 0.
+    """Rotation matrix to a unit quaternion (w, x, y, z), w >= 0 (Shepperd's method: the largest of the
+    four squared components is taken from the diagonal, the others from off-diagonal sums, so it stays
+    accurate near 180 degrees).
 
-    MuJoCo's ``mju_mat2Quat``, not ``pin.Quaternion(R)``: eigenpy 3.13's Quaternion-from-matrix
-    constructor leaks the converted 3x3 matrix (~80 bytes a call). The sim calls this every control
-    cycle, so it was the agent's ~1.2 MB a scan that no heap trim gave back (found with heaptrack).
+    Plain numpy rather than ``pin.Quaternion(R)``: eigenpy 3.13's Quaternion-from-matrix constructor leaks
+    the converted 3x3 matrix (~80 bytes a call). The sim calls this every control cycle, so it was the
+    agent's ~1.2 MB a scan that no heap trim gave back (found with heaptrack). Not MuJoCo's
+    ``mju_mat2Quat`` either: importing mujoco here, before the sim sets ``MUJOCO_GL``, breaks offscreen GL.
     """
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).reshape(9))
+    m = np.asarray(R, dtype=float)
+    t = np.trace(m)
+    diag = np.diag(m)
+    if t >= diag.max():
+        w = 0.5 * np.sqrt(max(1.0 + t, 0.0))
+        q = np.array([w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)])
+    else:
+        i = int(np.argmax(diag))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        r = np.sqrt(max(1.0 + m[i, i] - m[j, j] - m[k, k], 0.0))
+        s = 0.5 / r
+        q = np.empty(4)
+        q[0] = (m[k, j] - m[j, k]) * s
+        q[1 + i] = 0.5 * r
+        q[1 + j] = (m[j, i] + m[i, j]) * s
+        q[1 + k] = (m[k, i] + m[i, k]) * s
+    q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
 
 

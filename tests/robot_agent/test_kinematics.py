@@ -55,7 +55,7 @@ def test_probe_orientation_is_normal_and_orthonormal() -> None:
 
 
 def test_quat_wxyz_matches_pinocchio_and_keeps_w_non_negative() -> None:
-    """The quaternion comes from MuJoCo (pinocchio's constructor leaks); it must agree with pinocchio's up
+    """The quaternion is computed in numpy (pinocchio's constructor leaks); it must agree with pinocchio's up
     to sign, rotate like the matrix, and keep w >= 0, including rotations near 180 degrees."""
     rng = np.random.default_rng(7)
     axes = rng.normal(size=(200, 3))

@@ -36,6 +36,8 @@ def test_sim_scan_writes_a_force_plot_frames_and_a_report(tmp_path: Path) -> Non
     (("sim", "scan", "--organ", "heart"), "unknown organ"),
     (("bench", "control", "--organs", "liver", "--setpoints", "five"), "--setpoints must be numbers"),
     (("agent", "--robot-id", "bad:id"), "robot_id"),
+    (("bench", "agent-memory", "--organ", "heart"), "unknown organ"),
+    (("bench", "agent-memory", "--scans", "4", "--warmup", "3"), "--scans must be at least --warmup + 2"),
 ])
 def test_bad_input_gets_a_message_and_exit_2_without_a_traceback(args: tuple[str, ...], message: str) -> None:
     done = _uspilot(*args, timeout=120)
