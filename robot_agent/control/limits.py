@@ -36,6 +36,15 @@ class SafetyLimits(BaseModel):
     #: where Python on a shared 2-core machine stalls >200 ms under load while the physics (which only
     #: advances with the cycles) waits; a real robot PC's real-time loop would set ~10-20 ms.
     watchdog_timeout_ms: float = 500.0
+    #: F/T plausibility. Deeper than ``ft_check_indentation_m`` into the skin, by the patient-surface model
+    #: (the sim's ray cast; a real cell's registered surface), the sensor must read at least
+    #: ``ft_plausible_min_force_n``; less means a dead, disconnected or zero-stuck sensor, which would
+    #: otherwise defeat the force ceiling while the controller presses on for its set-point. The sim's
+    #: skin gives about 1 N/mm and saturates near 5 mm; at a 5 N set-point it read at least 0.9 N beyond
+    #: 4 mm on four organs (docs/safety.md, H1). A real cell sets these from its
+    #: tissue model.
+    ft_check_indentation_m: float = 0.004
+    ft_plausible_min_force_n: float = 0.5
 
 
 class ProtectiveStop(RuntimeError):
@@ -98,14 +107,20 @@ class SafetyLimiter:
             reason = f"protective stop latched: {self.tripped}"
         elif self._last is not None and (now - self._last) * 1000.0 > lim.watchdog_timeout_ms:
             reason = f"watchdog: no control cycle for {(now - self._last) * 1000.0:.0f} ms"
+        elif not np.all(np.isfinite(wrench := np.asarray(raw_wrench, dtype=float))):
+            reason = "F/T reading not finite (sensor fault)"
         else:
-            force = float(np.linalg.norm(np.asarray(raw_wrench, dtype=float)[:3]))
+            force = float(np.linalg.norm(wrench[:3]))
+            indentation = -distance_to_skin_m
             speed = float(np.linalg.norm(sample.tcp_velocity))
             near = sample.in_contact or distance_to_skin_m < lim.near_patient_distance_m
             speed_limit = lim.max_tcp_speed_near_patient_m_s if near else lim.max_tcp_speed_m_s
             margin = float(np.min(np.minimum(sample.q - self.lower, self.upper - sample.q)))
             if force > lim.max_force_n:
                 reason = f"force {force:.1f} N above the {lim.max_force_n:.1f} N ceiling"
+            elif indentation > lim.ft_check_indentation_m and force < lim.ft_plausible_min_force_n:
+                reason = (f"F/T implausible: the probe is {indentation * 1000:.1f} mm into the skin but the sensor "
+                          f"reads {force:.2f} N (dead or disconnected sensor)")
             elif speed > speed_limit:
                 where = "near the patient" if near else "in free space"
                 reason = f"TCP speed {speed * 1000:.0f} mm/s above {speed_limit * 1000:.0f} mm/s {where}"

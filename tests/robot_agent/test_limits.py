@@ -46,6 +46,27 @@ def test_force_ceiling_uses_raw_signal_magnitude() -> None:
         lim.check(sample(), np.array([12.0, 0, -17.0, 0, 0, 0]), 0.0)  # |F| = 20.8 N
 
 
+def test_a_sensor_reading_nothing_deep_in_the_skin_trips_as_implausible() -> None:
+    """A dead F/T sensor reads 0 N; the ceiling can then never trip while the controller presses on. The
+    patient-surface model says how deep the probe is: past the check depth, a near-zero reading trips."""
+    lim, _ = limiter()
+    lim.check(sample(contact=True), np.array([0, 0, -4.5, 0, 0, 0]), -0.005)  # 5 mm in, 4.5 N: plausible
+    lim.check(sample(contact=True), np.array([0, 0, -0.1, 0, 0, 0]), -0.003)  # shallow: not judged
+    lim.check(sample(), np.zeros(6), float("inf"))  # the surface model sees no skin under the probe
+    with pytest.raises(ProtectiveStop, match=r"F/T implausible: the probe is 5.0 mm into the skin .* 0.10 N"):
+        lim.check(sample(contact=True), np.array([0, 0, -0.1, 0, 0, 0]), -0.005)
+    with pytest.raises(ProtectiveStop, match="latched"):
+        lim.check(sample(), np.zeros(6), 0.1)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_wrench_trips_before_any_comparison(bad: float) -> None:
+    """NaN compares false with every limit, so an unchecked NaN force would pass the ceiling."""
+    lim, _ = limiter()
+    with pytest.raises(ProtectiveStop, match="not finite"):
+        lim.check(sample(), np.array([0, 0, bad, 0, 0, 0]), 0.1)
+
+
 def test_speed_limit_depends_on_distance_to_patient() -> None:
     lim, _ = limiter()
     lim.check(sample(v=0.3), np.zeros(6), 0.5)  # fast is fine far away

@@ -203,3 +203,27 @@ def test_a_stall_inside_the_frame_hook_trips_the_watchdog_and_retracts() -> None
         mc.scan(points, normals, SCAN_SPEED)
     assert len(calls) == 3  # tripped right after the stalled frame
     assert not mc.world.in_contact() and mc.world.distance_to_skin() > 0.02
+
+
+def test_a_dead_force_sensor_trips_as_implausible_and_retracts_under_the_ceiling() -> None:
+    """The F/T sensor dies (reads 0 N) before the approach: the admittance loop never feels the skin and
+    presses on. The limiter's plausibility check, from the probe's depth in the skin, must stop it and the
+    probe must leave the skin, with the true force (the physics', not the dead sensor's) far under 20 N."""
+    guard = ScriptedGuard(setpoint_n=5.0)
+    mc, points, normals = controller(guard)
+    world = mc.world
+    true_force: list[float] = []
+    step, sensor = world.step, world.wrench  # the bound method still reads the physics' own F/T
+
+    def stepping(n: int) -> None:
+        step(n)
+        true_force.append(float(np.linalg.norm(sensor()[:3])))
+
+    world.wrench = lambda: np.zeros(6)  # type: ignore[method-assign]  # the injected fault
+    world.step = stepping  # type: ignore[method-assign]
+    with pytest.raises(ProtectiveStop, match="F/T implausible"):
+        mc.approach(points[0], normals[0])
+        mc.scan(points, normals, SCAN_SPEED)
+    assert not world.in_contact() and world.distance_to_skin() > 0.02
+    assert max(true_force) > 2.0  # it did press into the skin, unseen by the sensor ...
+    assert max(true_force) < 10.0  # ... and was stopped long before the ceiling
