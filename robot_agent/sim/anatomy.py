@@ -126,6 +126,14 @@ def organ(name: str, side: str | None = None) -> Organ:
     raise KeyError(f"organ {name!r} has no side {want!r}")
 
 
+def organ_by_key(key: str) -> Organ:
+    """The organ instance of that unique key (``kidney_left``, ``liver``); KeyError when there is none."""
+    for o in ORGANS:
+        if o.key == key:
+            return o
+    raise KeyError(f"unknown organ instance {key!r}")
+
+
 def segment(name: str) -> BodySegment:
     for s in SEGMENTS:
         if s.name == name:

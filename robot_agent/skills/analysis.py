@@ -15,10 +15,10 @@ import numpy as np
 
 from robot_agent.perception.doppler import DopplerConfig, DopplerSimulator
 from robot_agent.perception.segmentation import dice, measure, segment_frame
-from robot_agent.sim import anatomy
 from robot_agent.sim.ultrasound import UltrasoundFrame, encode_jpeg
 from robot_agent.skills.context import SkillContext, SkillError
 from robot_agent.skills.state import KeyFrame
+from robot_agent.skills.targeting import exam_organ
 
 #: Doppler is acquired over about one cardiac cycle.
 DOPPLER_ACQUIRE_S = 1.0
@@ -44,7 +44,7 @@ def _keep(ctx: SkillContext, frame: UltrasoundFrame, organ_dice: float | None = 
 
 
 def segment_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
-    organ = anatomy.organ(str(args["organ"]))
+    organ = exam_organ(ctx, str(args["organ"]))
     frame = _live_frame(ctx, "segment_organ")
     seg = segment_frame(frame, organ.name)
     truth = frame.visible_mask(organ.key)
@@ -87,7 +87,7 @@ def freeze_image(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
 
 def measure_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     """Measure on the frozen frame if there is one, else on the segmented one, else on a fresh frame."""
-    organ = anatomy.organ(str(args["organ"]))
+    organ = exam_organ(ctx, str(args["organ"]))
     metric = str(args["metric"])
     seg_state = ctx.state.segmentation
     frame: UltrasoundFrame | None = ctx.state.frozen_frame
@@ -117,7 +117,7 @@ def measure_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
 
 def doppler_scan(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     """Image the flow: vessels are viewed along their course (flow across the beam shows no Doppler)."""
-    organ = anatomy.organ(str(args["organ"]))
+    organ = exam_organ(ctx, str(args["organ"]))
     mode = str(args.get("mode", "color"))
     if not ctx.world.in_contact():
         raise SkillError("doppler_scan: the probe is not on the skin (execute_robot first)")

@@ -14,6 +14,24 @@ from robot_agent.skills.patient import look
 from robot_agent.skills.state import ScanTarget
 
 
+def requested_organ(name: str, side: str | None) -> anatomy.Organ:
+    """The organ instance a request asks for; a side the organ does not have (the left liver, the right
+    spleen) is refused rather than quietly scanning another place."""
+    try:
+        return anatomy.organ(name, side)
+    except KeyError as exc:
+        raise SkillError(f"detect_organ: {exc.args[0]}") from None
+
+
+def exam_organ(ctx: SkillContext, name: str) -> anatomy.Organ:
+    """The organ instance this exam is about: the one ``detect_organ`` targeted when it is the organ
+    named (so the later steps of a left-carotid exam judge the left carotid), else the default instance."""
+    target = ctx.state.target
+    if target is not None and target.organ == name:
+        return anatomy.organ_by_key(target.organ_key)
+    return anatomy.organ(name)
+
+
 def detect_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     """Estimate the organ's skin area from the RGB-D image and body proportions; plan the sweep path.
 
@@ -21,7 +39,7 @@ def detect_organ(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     path then follows the body surface between the estimated ends. The true organ position is read only
     to report the localisation error.
     """
-    organ = anatomy.organ(str(args["organ"]))
+    organ = requested_organ(str(args["organ"]), args.get("side"))
     rgb, depth, camera = look(ctx)
     try:
         estimate = localise_organs(rgb, depth, camera, [organ.key])[organ.key]

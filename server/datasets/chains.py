@@ -100,6 +100,8 @@ def _args(graph: ApiGraph, api: str, spec: ChainSpec) -> dict[str, Any]:
         allowed = props["organ"].get("enum", [])
         if spec.organ in allowed:
             args["organ"] = spec.organ
+    if spec.side and "side" in props:  # the request named a side of a paired organ ("the left kidney")
+        args["side"] = spec.side
     if api == "change_probe" and profile:
         args["probe"] = profile.probe
     if api == "publish_report" and profile:

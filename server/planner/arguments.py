@@ -2,7 +2,10 @@
 
 Enumerated values are chosen by likelihood (the chooser can only return a listed value), defaults fill
 the rest, and a required number without a default gets the middle of its range, which the schema
-admits. Every planner's output is validated against the graph afterwards in any case.
+admits. A qualifier (a parameter whose schema says ``"x-qualifies": "<other parameter>"``, such as the
+side of a paired organ) is never guessed: it is set only when the text names it next to the value it
+qualifies ("the left kidney"), else left out so the robot's default applies. Every planner's output is
+validated against the graph afterwards in any case.
 """
 
 from __future__ import annotations
@@ -33,6 +36,35 @@ def verbatim_value(subtask: str, values: Sequence[Any]) -> Any | None:
     return named[0]
 
 
+#: Where a qualifier's word may stand relative to the first word of the qualified value: "left kidney",
+#: "left-sided kidney", "kidney on the left", "carotid artery, right side".
+_QUALIFIER_PATTERNS = (r"\b{q}(?:-sided)?\s+{v}\b", r"\b{v}\w*(?:\s+\w+)?\s+on\s+the\s+{q}\b",
+                       r"\b{v}\w*(?:\s+\w+)?,\s+{q}\s+side\b")
+#: Two qualifier words joined ("left and right kidneys", "right or left"): both sides, not one.
+_JOINED = r"\b(?:{a})\s+(?:and|or|&)\s+(?:{a})\b"
+
+
+def qualifier_value(texts: Sequence[str], values: Sequence[Any], qualified: Any) -> Any | None:
+    """The one qualifier value a text names next to ``qualified`` ("left" in "the left carotid"), trying the
+    texts in order (the subtask, then the whole request); None when none or both are named there.
+
+    Only the qualified value's first word is needed ("left carotid" for ``carotid_artery``).
+    """
+    head = re.escape(spoken(qualified).split()[0].lower())
+    words = [re.escape(spoken(v).strip().lower()) for v in values]
+    for text in texts:
+        low = text.lower()
+        if re.search(_JOINED.format(a="|".join(words)), low):
+            return None
+        named = [v for v, w in zip(values, words, strict=True)
+                 if any(re.search(p.format(q=w, v=head), low) for p in _QUALIFIER_PATTERNS)]
+        if len(named) == 1:
+            return named[0]
+        if named:  # both named apart ("the left kidney, then the right kidney"): not for a rule to pick
+            return None
+    return None
+
+
 def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api: str,
               carried: dict[str, Any] | None = None) -> dict[str, Any]:
     """Arguments for ``api`` from its subtask, in this order for an enumerated one: the value the
@@ -43,7 +75,10 @@ def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api
     schema = graph.spec(api).params
     required = set(schema.get("required", []))
     args: dict[str, Any] = {}
-    for name, prop in schema.get("properties", {}).items():
+    properties = schema.get("properties", {})
+    for name, prop in properties.items():
+        if "x-qualifies" in prop:
+            continue  # after the value it qualifies
         if "enum" in prop:
             value = verbatim_value(subtask, prop["enum"])
             if value is None and carried is not None and carried.get(name) in prop["enum"]:
@@ -58,4 +93,10 @@ def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api
         elif name in required and "minimum" in prop and "maximum" in prop:
             mid = (prop["minimum"] + prop["maximum"]) / 2
             args[name] = int(mid) if prop.get("type") == "integer" else mid
+    for name, prop in properties.items():
+        qualified = args.get(prop.get("x-qualifies", ""))
+        if qualified is not None:
+            value = qualifier_value((subtask, request), prop["enum"], qualified)
+            if value is not None:
+                args[name] = value
     return args

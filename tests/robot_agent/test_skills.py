@@ -235,3 +235,27 @@ def test_a_camera_step_parks_an_arm_left_over_the_patient(runner: SimRunner) -> 
     assert again.status == "completed", again.detail
     assert np.abs(runner.world.q - runner.world.home_q).max() < 0.01
     assert again.result["localisation_error_m"] < 0.02
+
+
+def test_a_named_side_is_scanned_and_judged_on_that_side(runner: SimRunner) -> None:
+    """"The left carotid": detect_organ targets the left instance (patient frame y < 0, +y is the
+    patient's right), and the later steps judge that instance: segmenting the left carotid's view is
+    scored against the left carotid's mask (before, against the right one's)."""
+    plan_id = _fresh(runner)
+    steps = [("change_probe", {"probe": "linear"}), ("detect_organ", {"organ": "carotid_artery", "side": "left"}),
+             ("execute_robot", {}), ("segment_organ", {"organ": "carotid_artery"})]
+    outs = _run(runner, plan_id, steps)
+    assert [o.status for o in outs] == ["completed"] * 4, [o.detail for o in outs]
+    assert outs[1].result["organ"] == "carotid_artery_left"
+    target = runner.state.target
+    assert target is not None and target.organ_key == "carotid_artery_left"
+    assert all(runner.world.world_to_patient(p)[1] < -0.01 for p in target.path_points)
+    assert outs[3].result["organ"] == "carotid_artery_left" and outs[3].result["dice"] > 0.8
+
+
+def test_a_side_the_organ_does_not_have_is_refused_without_motion(runner: SimRunner) -> None:
+    plan_id = _fresh(runner)
+    q0 = runner.world.q.copy()
+    out = runner.run_call(plan_id, 0, "detect_organ", {"organ": "spleen", "side": "right"}, None)
+    assert out.status == "failed" and "spleen" in out.detail and "no side 'right'" in out.detail
+    assert np.allclose(runner.world.q, q0, atol=1e-6) and runner.state.target is None

@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from server.planner.arguments import fill_args, verbatim_value
+from server.planner.arguments import fill_args, qualifier_value, verbatim_value
 from shared.api_graph import ApiGraph
 
 
@@ -60,3 +60,41 @@ def test_a_vague_later_step_keeps_the_organ_an_earlier_step_chose(ultrasound_gra
     assert named == {"organ": "kidney"} and carried["organ"] == "kidney"  # a named organ always wins
     alone = fill_args(chooser, ultrasound_graph, "x", "Segment fat area from the image", "segment_organ")
     assert chooser.asked == ["organ"] and alone == {"organ": "carotid_artery"}  # no plan context: the chooser
+
+
+@pytest.mark.parametrize(("text", "organ", "expected"), [
+    ("Scan the patient's left kidney", "kidney", "left"),
+    ("scan the LEFT carotid artery please", "carotid_artery", "left"),  # the organ's first word is enough
+    ("Image the kidney on the right", "kidney", "right"),
+    ("Check the carotid artery, right side", "carotid_artery", "right"),
+    ("right-sided femoral pulse is weak", "femoral_artery", "right"),
+    ("Scan the kidneys on the left", "kidney", "left"),
+    ("Lie in left lateral decubitus, then scan the kidney", "kidney", None),  # "left" not next to the organ
+    ("Scan the left and right kidney", "kidney", None),  # both sides: not one to pick
+    ("The left kidney first, then the right kidney", "kidney", None),
+    ("Scan the kidney", "kidney", None),
+    ("My left side hurts, scan the liver", "liver", None),
+])
+def test_a_side_is_taken_only_where_the_text_puts_it_next_to_the_organ(text: str, organ: str,
+                                                                        expected: str | None) -> None:
+    assert qualifier_value([text], ["left", "right"], organ) == expected
+
+
+def test_the_side_of_a_paired_organ_is_never_guessed(ultrasound_graph: ApiGraph) -> None:
+    """``detect_organ.side`` qualifies the organ: set from the subtask, else from the request, when it
+    names it next to the organ; otherwise left out (the robot's default side), and never asked of the
+    model, which would pick one of two sides at random for a request that named none."""
+    chooser = RecordingChooser()
+    named = fill_args(chooser, ultrasound_graph, "scan my neck", "Use camera to detect the left carotid artery area",
+                      "detect_organ")
+    assert named == {"organ": "carotid_artery", "side": "left"} and chooser.asked == []
+    from_request = fill_args(chooser, ultrasound_graph, "Please scan the right kidney",
+                             "Use camera to detect the kidney area", "detect_organ")
+    assert from_request == {"organ": "kidney", "side": "right"}
+    unnamed = fill_args(chooser, ultrasound_graph, "scan my belly", "Use camera to detect the kidney area",
+                        "detect_organ")
+    assert unnamed == {"organ": "kidney"} and chooser.asked == []
+    vague = fill_args(chooser, ultrasound_graph, "my left flank hurts", "Find the organ", "detect_organ")
+    assert chooser.asked == ["organ"] and "side" not in vague  # the organ was chosen; no side was guessed
+    assert ultrasound_graph.validate_args("detect_organ", named) == []
+    assert ultrasound_graph.validate_args("detect_organ", {"organ": "kidney", "side": "middle"})

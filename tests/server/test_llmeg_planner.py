@@ -45,6 +45,18 @@ def test_default_plan_is_valid_and_inside_the_graph(services: Services, planner:
     assert {"decompose", "embed", "select", "order", "arguments"} <= set(result.timings_ms)
 
 
+def test_a_named_side_reaches_the_plan_and_an_unnamed_one_is_left_to_the_robot(services: Services) -> None:
+    """Through the whole /plan pipeline on the real model: "the left carotid" puts ``side: left`` on
+    detect_organ (the graph had no side before, so this request scanned the right one); a request that
+    names no side gets none, so the robot's default applies."""
+    left = services.plan("Scan the patient's left carotid artery and send the report to vascular surgery.")
+    assert left.valid, left.violations
+    detect = [s for s in left.plan.steps if s.api == "detect_organ"]
+    assert detect and detect[0].args == {"organ": "carotid_artery", "side": "left"}
+    plain = services.plan(SCAN)
+    assert all("side" not in s.args for s in plain.plan.steps)
+
+
 def test_prompted_baseline_stays_selectable(services: Services) -> None:
     from server.planner.prompted import PromptedPlanner
 

@@ -24,7 +24,7 @@ ORGANS = {
 # The paper's nine APIs and the argument names each must take.
 PAPER_APIS: dict[str, set[str]] = {
     "change_probe": {"probe"},
-    "detect_organ": {"organ"},
+    "detect_organ": {"organ", "side"},  # side: beyond the paper (which of a paired organ)
     "execute_robot": set(),
     "segment_organ": {"organ"},
     "publish_report": {"department"},
@@ -80,6 +80,9 @@ def test_paper_apis_take_the_required_arguments(ultrasound_graph: ApiGraph) -> N
         assert set(_props(ultrasound_graph, name)) == args, name
     assert _props(ultrasound_graph, "change_probe")["probe"]["enum"] == ["linear", "curvilinear"]
     assert set(_props(ultrasound_graph, "detect_organ")["organ"]["enum"]) == ORGANS
+    side = _props(ultrasound_graph, "detect_organ")["side"]
+    assert side["enum"] == ["left", "right"] and side["x-qualifies"] == "organ"
+    assert "side" not in ultrasound_graph.spec("detect_organ").params["required"]  # absent: the robot's default
     assert set(_props(ultrasound_graph, "segment_organ")["organ"]["enum"]) == ORGANS
     assert {"gastroenterology", "hepatology", "nephrology", "radiology"} <= set(
         _props(ultrasound_graph, "publish_report")["department"]["enum"]
