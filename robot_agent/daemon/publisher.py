@@ -114,12 +114,24 @@ def sample_from_cycle(sample: CycleSample) -> TelemetrySample:
     )
 
 
+#: A batch spanning ``flush_s`` less this closes: float sums of control periods land a hair short of it.
+SAMPLE_SPAN_SLACK_S = 1e-9
+
+
 class TelemetryPublisher:
     """Buffers every control-cycle sample and XADDs one TelemetryBatchEnvelope about every ``flush_s``.
 
-    Flushing happens on the caller's thread when a sample arrives and the period has elapsed (so there is
-    no timer thread racing the control loop), and on :meth:`flush` at step boundaries. At 500 Hz and
-    0.1 s that is ~50 samples and one XADD per batch, i.e. ~10 XADDs a second.
+    Flushing happens on the caller's thread when a sample arrives (so there is no timer thread racing the
+    control loop), and on :meth:`flush` at step boundaries. A batch closes when it spans ``flush_s`` of
+    the samples' own time, or ``flush_s`` of wall clock has passed, or it holds ``max_batch`` samples. At
+    500 Hz and 0.1 s that is ~50 samples and ~10 XADDs a second on a real arm.
+
+    Why the samples' time too: the stream is trimmed by entry count (MAXLEN), so its size in bytes is
+    count x batch size. The simulated cell runs several times faster than real time; closing batches by
+    wall clock alone made them several times larger there (the soak's telemetry stream grew from 142 to
+    177 MB at a constant 3,000 entries as the machine got less busy). By sample time a batch holds the
+    same ~50 samples however fast the cell runs, so the stream stays ~5 minutes of robot time and its
+    memory is bounded by ``maxlen x max_batch`` samples.
     """
 
     def __init__(
@@ -132,7 +144,7 @@ class TelemetryPublisher:
         flush_s: float,
         link: LinkState,
         clock: Callable[[], float] = time.monotonic,
-        max_batch: int = 500,
+        max_batch: int = 100,
     ) -> None:
         self._r, self._robot_id, self._stream, self._maxlen = client, robot_id, stream, maxlen
         self._flush_s, self._link, self._clock, self._max_batch = flush_s, link, clock, max_batch
@@ -154,7 +166,8 @@ class TelemetryPublisher:
             self._buf.append(sample if isinstance(sample, TelemetrySample) else sample_from_cycle(sample))
         except (ValueError, TypeError) as exc:  # NaN from a diverged sim: drop the sample, keep the loop
             log.warning("telemetry sample dropped: %s", exc)
-        if len(self._buf) >= self._max_batch or self._clock() - self._last_flush >= self._flush_s:
+        if (len(self._buf) >= self._max_batch or self._clock() - self._last_flush >= self._flush_s
+                or (len(self._buf) > 1 and self._buf[-1].t - self._buf[0].t >= self._flush_s - SAMPLE_SPAN_SLACK_S)):
             self.flush()
 
     def flush(self) -> None:

@@ -383,6 +383,23 @@ def test_telemetry_batches_are_dense_and_streams_stay_trimmed(
     assert redis_client.xlen(names.frames) <= 20 + 100
 
 
+def test_telemetry_batches_hold_the_same_robot_time_however_fast_the_cell_runs(
+        redis_client: redis.Redis, stream_names: StreamNames) -> None:
+    """The stream is trimmed by entry count, so its bytes are count x batch size. A sim running far faster
+    than real time (here: a frozen wall clock) must still close a batch every ~0.1 s of sample time, not
+    fill it to the cap (before: 500 samples a batch, ten times the real arm's, and the soak's Redis grew
+    with the machine's speed at a constant entry count)."""
+    names = stream_names
+    tel = TelemetryPublisher(redis_client, robot_id=names.robot_id, stream=names.telemetry, maxlen=1000,
+                             flush_s=0.1, link=LinkState(), clock=lambda: 0.0)
+    for k in range(2500):  # 5 s of robot time at 500 Hz, in no wall time at all
+        tel.add_cycle(sample(k * 0.002))
+    tel.flush()
+    sizes = [len(decode_entry(fields).samples) for _id, fields in redis_client.xrange(names.telemetry)]
+    assert sum(sizes) == 2500 and 45 <= len(sizes) <= 55
+    assert max(sizes) <= 51  # ~0.1 s of samples each, far under the 100-sample cap
+
+
 def test_frames_are_rate_limited_per_source(redis_client: redis.Redis, stream_names: StreamNames) -> None:
     now = [0.0]
     pub = FramePublisher(redis_client, robot_id=stream_names.robot_id, stream=stream_names.frames, maxlen=100,
