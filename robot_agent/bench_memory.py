@@ -23,7 +23,7 @@ import numpy as np
 from robot_agent.protocols import full_exam
 from robot_agent.settings import AgentSettings
 from shared.graph_io import load_shipped_graph
-from shared.heap import release_free_heap
+from shared.heap import release_free_heap, resident_kb
 
 #: Scans before the slope is judged: the first ones fill caches (GL context, shaders, segmentation priors).
 DEFAULT_WARMUP_SCANS = 3
@@ -46,11 +46,10 @@ class CountingFrameSink:
 
 def rss_mb() -> float:
     """This process's resident set (MB), from /proc (the figure the soak samples too)."""
-    with open("/proc/self/status") as status:
-        for line in status:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    raise RuntimeError("VmRSS missing from /proc/self/status")
+    kb = resident_kb()
+    if kb is None:
+        raise RuntimeError("VmRSS missing from /proc/self/status")
+    return kb / 1024
 
 
 def growth_per_scan(rss: list[float], warmup: int) -> float | None:

@@ -15,6 +15,7 @@ import ctypes.util
 import time
 from collections.abc import Callable
 from functools import lru_cache
+from pathlib import Path
 
 
 @lru_cache(maxsize=1)
@@ -60,3 +61,15 @@ class HeapTrimmer:
         self.trims += 1
         release_free_heap()
         return True
+
+
+def resident_kb(pid: int | str = "self") -> int | None:
+    """A process's resident set (``VmRSS``, kB) from /proc; None when it is gone or reports none. The one
+    reader behind the soak's process-tree figure and the agent-memory bench's own."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        return None
+    return None

@@ -41,8 +41,7 @@ class SafetyLimits(BaseModel):
     #: ``ft_plausible_min_force_n``; less means a dead, disconnected or zero-stuck sensor, which would
     #: otherwise defeat the force ceiling while the controller presses on for its set-point. The sim's
     #: skin gives about 1 N/mm and saturates near 5 mm; at a 5 N set-point it read at least 0.9 N beyond
-    #: 4 mm on four organs (docs/safety.md, H1). A real cell sets these from its
-    #: tissue model.
+    #: 4 mm on four organs (docs/safety.md, H1). A real cell sets these from its tissue model.
     ft_check_indentation_m: float = 0.004
     ft_plausible_min_force_n: float = 0.5
 

@@ -52,6 +52,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from server.loadtest.runner import Sample, _request_numbers, check_loopback, make_client, numbered_body
 from server.loadtest.runner import _one as request_once  # one timed request, as the load tester measures it
 from server.loadtest.stats import summarize
+from shared.heap import resident_kb
 
 #: Session states after which the agent does nothing more with a plan (SessionState.status).
 TERMINAL = frozenset({"completed", "failed", "interrupted", "estop", "rejected", "skipped"})
@@ -141,11 +142,10 @@ def rss_mb(pid: int | None) -> float | None:
     total, todo, found = 0, [pid], False
     while todo:
         p = todo.pop()
-        with contextlib.suppress(OSError):
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1]) * 1024
-                    found = found or p == pid
+        kb = resident_kb(p)
+        if kb is not None:
+            total += kb * 1024
+            found = found or p == pid
         todo.extend(children.get(p, []))
     return round(total / _MB, 1) if found else None
 
