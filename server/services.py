@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
+from server.planner.exemplars import ExemplarError, ExemplarIndex
 from server.planner.live_commands import live_control_apis
 from server.planner.live_head import NONE, LiveCommandHead, LiveHeadCheckpoint, safe_fallback
 from server.planner.live_head import SHIPPED as LIVE_HEAD_SHIPPED
@@ -20,6 +21,7 @@ from server.planner.llmeg.features import build_features
 from server.planner.llmeg.planner import LLMEGPlanner
 from server.planner.output import PlannerOutput, live_control_output
 from server.planner.prompted import PromptedPlanner
+from server.project_paths import resolve_project_path
 from server.qa.base_answer import BaseModelQA
 from server.router.hidden_state import CLASS_ADAPTER, SHIPPED, FeatureCache, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
@@ -242,11 +244,16 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
     try:
         checkpoint = PlannerCheckpoint.load(path)
         features = build_features(checkpoint.features, llm, settings.llm.cache_dir)  # type: ignore[arg-type]
+        exemplars = (ExemplarIndex.from_file(resolve_project_path(cfg.exemplars), features)
+                     if cfg.decompose_shots == "retrieved" else None)
         return LLMEGPlanner(llm, graph, checkpoint, features, max_subtasks=cfg.max_subtasks,
                             subtask_tokens=cfg.subtask_tokens, order=cfg.order, beam_width=cfg.beam_width,
-                            detect_live_commands=detect, decompose_adapter=cfg.decompose_adapter)
+                            detect_live_commands=detect, decompose_adapter=cfg.decompose_adapter,
+                            exemplars=exemplars, shots=cfg.decompose_shots_k, bridge=cfg.bridge_gaps)
     except CheckpointError as exc:
         raise ModelNotAvailableError(f"{exc}; or set USPILOT_PLANNER__METHOD=prompted") from None
+    except ExemplarError as exc:
+        raise ModelNotAvailableError(str(exc)) from None
 
 
 def build_services(settings: Settings, batch_observer: BatchObserver | None = None) -> Services:

@@ -99,6 +99,16 @@ class PlannerSettings(BaseModel):
     #: "robot" plans more exactly (0.567 vs 0.467) but worse on direct commands (0.35 vs 0.45) and 3.5x
     #: slower (no few-shot text for prompt-lookup drafts), past /plan's latency budget.
     decompose_adapter: str = "base"
+    #: The decomposition's worked examples: "fixed" (four hand-written ones) or "retrieved" (the
+    #: ``decompose_shots_k`` Instruction Set train requests nearest to each request, MiniLM cosine;
+    #: ``server.planner.exemplars``). The file is read once at start-up; a relative path is taken from
+    #: the working directory, else from the project root.
+    decompose_shots: Literal["fixed", "retrieved"] = "fixed"
+    decompose_shots_k: int = Field(default=3, ge=1, le=8)
+    exemplars: Path = Path("data/instructions/instruction_set.jsonl")
+    #: Insert the one API the graph puts between two selected APIs when the chain cannot go on without it
+    #: ("Publish report" right after "Execute robotic scanning" gets the segmentation the graph requires).
+    bridge_gaps: bool = False
 
 
 class AnswerSettings(BaseModel):

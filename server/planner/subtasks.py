@@ -23,7 +23,7 @@ _EXAMPLES: tuple[tuple[str, str], ...] = (
      "ultrasound image. Step 5. Publish report to gastroenterology department. Step 6. Done")),
 )
 #: The prompt ends inside the first step so the model cannot wander off the format.
-_OPENING = "Step 1."
+STEP_OPENING = "Step 1."
 
 #: The knowledge adapter trained on the Instruction Set (``uspilot train adapter robot``).
 ROBOT_ADAPTER = "robot"
@@ -38,13 +38,13 @@ def decomposition_prompt(request: str, examples: Sequence[tuple[str, str]] = _EX
     Other domains (UltraTool, TMDB) pass their own examples and header, written in the same format.
     """
     shots = "".join(f"Request: {r}\nSteps: {s}\n\n" for r, s in examples)
-    return f"{header}{shots}Request: {request.strip()}\nSteps: {_OPENING}"
+    return f"{header}{shots}Request: {request.strip()}\nSteps: {STEP_OPENING}"
 
 
 def adapter_prompt(request: str, header: str = _HEADER) -> str:
     """The zero-shot prompt the robot adapter is trained on and runs with: the adapter has learned the
     step format, so the few-shot examples (~300 tokens a decomposition) are not needed."""
-    return f"{header}Request: {request.strip()}\nSteps: {_OPENING}"
+    return f"{header}Request: {request.strip()}\nSteps: {STEP_OPENING}"
 
 
 def format_steps(subtasks: Sequence[str]) -> str:
@@ -70,12 +70,19 @@ def parse_subtasks(text: str, limit: int) -> list[str]:
     return subtasks
 
 
-def decompose(llm: LLMBackend, request: str, *, limit: int, max_new_tokens: int,
-              adapter: str | None = None, prompt: str | None = None) -> tuple[list[str], str]:
-    """(subtasks, raw step text) for one request (``prompt``: a ready prompt from :func:`decomposition_prompt`)."""
+def decompose(llm: LLMBackend, request: str, *, limit: int, max_new_tokens: int, adapter: str | None = None,
+              prompt: str | None = None, examples: Sequence[tuple[str, str]] | None = None) -> tuple[list[str], str]:
+    """(subtasks, raw step text) for one request.
+
+    ``prompt``: a ready prompt from :func:`decomposition_prompt`; ``examples``: (request, steps) pairs to
+    show instead of the fixed ones (``server.planner.exemplars``: the nearest training requests), with any
+    adapter. With neither, the robot adapter runs zero-shot and the base model on the fixed examples.
+    """
+    if prompt is None and examples:
+        prompt = decomposition_prompt(request, examples)
     if prompt is None:
         prompt = adapter_prompt(request) if llm.resolve_adapter(adapter) == ROBOT_ADAPTER else decomposition_prompt(request)
     continuation = llm.generate([prompt], max_new_tokens=max_new_tokens,
                                 adapter=adapter, stop=["Done", "\nRequest:", "\n\n"])[0]
-    raw = f"{_OPENING} {continuation}"
+    raw = f"{STEP_OPENING} {continuation}"
     return parse_subtasks(raw, limit), raw

@@ -29,14 +29,13 @@ from tqdm import tqdm
 
 from server.llm.adapters.module import DEFAULT_ADAPTER_LEN, SHIPPED_DIR, AdapterCheckpoint
 from server.llm.hf_causal import HFCausalLM
-from server.planner.subtasks import adapter_prompt
+from server.planner.subtasks import STEP_OPENING, adapter_prompt
 
 QA_DATA = Path("data/questions/ultrasound_qa.jsonl")
 ROBOT_DATA = Path("data/instructions/instruction_set.jsonl")
 #: The QA held-out share and the seed that draws it (shared by training and the benchmark).
 QA_TEST_SHARE = 0.1
 QA_SPLIT_SEED = 0
-_OPENING = "Step 1."
 #: Steps per task that fit one run into ~10 min of a loaded 2-core CPU (~1 epoch of QA, ~0.2 of the
 #: Instruction Set, whose step texts are formulaic).
 DEFAULT_STEPS = {"qa": 80, "robot": 60}
@@ -81,7 +80,7 @@ def robot_pairs(rows: Sequence[dict]) -> list[tuple[str, str]]:
     out = []
     for r in rows:
         text = r["output"].strip()
-        text = text.removeprefix(_OPENING)
+        text = text.removeprefix(STEP_OPENING)
         out.append((adapter_prompt(r["instruction"]), text))
     return out
 

@@ -20,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
+from server.project_paths import resolve_project_path
 from server.settings import Settings
 from server.voice.audio import read_wav
-from server.voice.lm import instruction_rows, resolve_data_dir
+from server.voice.lm import instruction_rows
 from server.voice.stt import Transcriber, build_transcriber
 from server.voice.text import normalize, word_error_rate, written_form
 from server.voice.tts import synthesize
@@ -102,7 +103,7 @@ def run_voice_bench(settings: Settings, *, items: int, voices: list[str], speeds
     cfg = settings.voice
     wake = WakeWord(cfg.wake_phrases, cfg.wake_window_words, cfg.wake_min_relative, cfg.wake_min_alone)
     text_only = WakeWord(cfg.wake_phrases, cfg.wake_window_words)
-    requests = pick_requests(resolve_data_dir(cfg.data_dir), items, text_only)
+    requests = pick_requests(resolve_project_path(cfg.data_dir), items, text_only)
     domain = build_transcriber(settings, "domain")
     middle = sorted(speeds)[len(speeds) // 2]
     records: dict[str, list[dict]] = {"domain": [], "generic": []}

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.datasets.organs import ORGANS
+from server.project_paths import resolve_project_path
 from server.voice.lexicon import build_lexicon
 from server.voice.text import normalize
 from shared.api_graph import ApiGraph
@@ -64,15 +65,6 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
-
-
-def resolve_data_dir(data_dir: Path) -> Path:
-    """``data_dir`` as given, or, when relative and absent here, under the project root (the checkout this
-    package lives in), so ``uspilot voice`` works from any folder of a checkout."""
-    if data_dir.is_absolute() or data_dir.exists():
-        return data_dir
-    beside = Path(__file__).resolve().parents[2] / data_dir
-    return beside if beside.exists() else data_dir
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -201,7 +193,7 @@ def spoken_forms(sentences: list[str]) -> dict[str, str]:
 def build_domain_model(data_dir: Path, graph: ApiGraph, wake_phrases: list[str], cache_dir: Path,
                        espeak: str = "espeak-ng") -> DomainModel:
     """The cached domain model for these inputs, built (a few seconds) the first time."""
-    data_dir = resolve_data_dir(data_dir)
+    data_dir = resolve_project_path(data_dir)
     surface = domain_sentences(data_dir, graph)
     if not surface:
         raise FileNotFoundError(f"no request texts under {data_dir} (data/instructions/instruction_set.jsonl)")

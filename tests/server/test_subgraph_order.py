@@ -27,21 +27,25 @@ def random_scorer(seed: int):
     return lambda path, candidates: [rng.uniform(-10, 10) for _ in candidates]
 
 
-def _check(graph: ApiGraph, selected: list[str], nodes: tuple[str, ...], links: tuple[tuple[str, str], ...]) -> None:
+def _check(graph: ApiGraph, selected: list[str], nodes: tuple[str, ...], links: tuple[tuple[str, str], ...],
+           bridged: tuple[str, ...] = ()) -> None:
     edges = {(e.source, e.target) for e in graph.edges}
-    assert set(nodes) <= set(selected)
+    assert set(nodes) <= set(selected) | set(bridged)
+    assert not set(bridged) & set(selected)
     assert len(nodes) == len(set(nodes))
     assert all(link in edges for link in links), "a link outside the graph"
     assert all(a in nodes and b in nodes for a, b in links)
 
 
 @settings(max_examples=300, deadline=None)
-@given(graphs_and_selections(), st.booleans(), st.integers(1, 4))
+@given(graphs_and_selections(), st.booleans(), st.integers(1, 4), st.booleans())
 def test_generated_plans_only_use_graph_edges(case: tuple[ApiGraph, list[str], int], restart: bool,
-                                              beam: int) -> None:
+                                              beam: int, bridge: bool) -> None:
     graph, selected, seed = case
-    out = generate_subgraph(selected, graph, random_scorer(seed), beam_width=beam, restart=restart)
-    _check(graph, selected, out.nodes, out.links)
+    out = generate_subgraph(selected, graph, random_scorer(seed), beam_width=beam, restart=restart, bridge=bridge)
+    _check(graph, selected, out.nodes, out.links, out.bridged)
+    if not bridge:
+        assert not out.bridged
     assert set(out.nodes) | set(out.dropped) == set(selected)
     if restart:
         assert not out.dropped, "with restarts every selected vertex is placed"
@@ -99,3 +103,45 @@ def test_scorer_decides_among_allowed_candidates_only() -> None:
     assert out.nodes == ("a", "b", "c")
     assert out.links == (("a", "b"), ("b", "c"))
     assert all(set(c) <= {"a", "b", "c"} for c in seen)
+
+
+def _chain_graph(edges: list[tuple[str, str]]) -> ApiGraph:
+    names = sorted({n for e in edges for n in e})
+    return ApiGraph(graph_id="g", apis=[ApiSpec(name=n, description=n) for n in names],
+                    edges=[ApiEdge(source=a, target=b) for a, b in edges])
+
+
+def test_a_gap_the_graph_fills_one_way_only_is_bridged() -> None:
+    graph = _chain_graph([("scan", "segment"), ("segment", "report"), ("scan", "doppler")])
+    prefer_given_order = lambda path, candidates: [-float(["scan", "report"].index(c)) for c in candidates]  # noqa: E731
+    without = generate_subgraph(["scan", "report"], graph, prefer_given_order)
+    assert without.nodes == ("scan",) and without.dropped == ("report",) and not without.bridged
+    out = generate_subgraph(["scan", "report"], graph, prefer_given_order, bridge=True)
+    assert out.nodes == ("scan", "segment", "report")
+    assert out.links == (("scan", "segment"), ("segment", "report"))
+    assert out.bridged == ("segment",) and not out.dropped
+
+
+def test_a_gap_two_apis_could_fill_is_left_open() -> None:
+    graph = _chain_graph([("scan", "segment"), ("segment", "report"), ("scan", "save"), ("save", "report")])
+    out = generate_subgraph(["scan", "report"], graph, lambda path, c: [0.0] * len(c), bridge=True)
+    assert not out.bridged and len(out.nodes) == 1 and len(out.dropped) == 1
+
+
+def test_a_bridge_is_never_taken_where_a_selected_api_follows_directly() -> None:
+    graph = _chain_graph([("scan", "segment"), ("segment", "report"), ("scan", "measure"), ("measure", "save")])
+    # "measure" follows "scan" directly, so the chain goes there; "report" is then out of reach
+    # (measure -> save -> report is not a single hop), and nothing is inserted to reach it.
+    out = generate_subgraph(["scan", "measure", "report"], graph, lambda path, c: [0.0] * len(c), bridge=True)
+    assert out.nodes[:2] == ("scan", "measure") and "segment" not in out.nodes
+
+
+def test_the_ultrasound_report_after_a_scan_gets_its_segmentation() -> None:
+    from shared.graph_io import load_shipped_graph
+
+    graph = load_shipped_graph("ultrasound")
+    asked = ["change_probe", "detect_organ", "execute_robot", "publish_report"]
+    in_order = lambda path, candidates: [-float(asked.index(c)) for c in candidates]  # noqa: E731
+    out = generate_subgraph(asked, graph, in_order, bridge=True)
+    assert out.nodes == ("change_probe", "detect_organ", "execute_robot", "segment_organ", "publish_report")
+    assert out.bridged == ("segment_organ",)

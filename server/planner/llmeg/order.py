@@ -6,6 +6,10 @@ says. The scorer (the LLM conditioned on the subtasks, or the selector's own sub
 ranks the allowed candidates; a small beam keeps the best-covering, best-scored chains.
 
 When no selected vertex is reachable from the chain's end:
+- ``bridge=True`` (robot plans) first tries a selected vertex that exactly one unselected vertex joins to
+  the chain's end, and inserts that one (reported in ``bridged``): a decomposition that skipped
+  "Segment the kidney" before "Publish report" gets the segmentation the graph requires there, instead
+  of losing the report. Only a single, unambiguous intermediate is ever added, and only along edges;
 - ``restart=True`` (benchmarks on foreign graphs) begins a new chain, with no link between the two;
 - ``restart=False`` (robot plans, which must be one connected chain) stops there, and the vertices
   left out are reported so the caller can say so.
@@ -19,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 from shared.api_graph import ApiGraph
 
@@ -33,6 +38,8 @@ class OrderedPlan:
     nodes: tuple[str, ...]
     links: tuple[tuple[str, str], ...]
     dropped: tuple[str, ...] = ()
+    #: Vertices no subtask asked for, inserted because the graph allows no other way to a selected one.
+    bridged: tuple[str, ...] = ()
 
 
 @dataclass
@@ -55,13 +62,26 @@ def _allowed(beam: _Beam, selected: Sequence[str], graph: ApiGraph, restart: boo
     return (remaining, False) if restart else ([], False)
 
 
+def single_bridges(last: str, targets: Sequence[str], graph: ApiGraph, avoid: Sequence[str]) -> dict[str, str]:
+    """target → the one vertex ``u`` (not in ``avoid``) with edges last → u → target, for each target
+    that exactly one such vertex joins to ``last``; a target two vertices could join is left out, since
+    choosing between them would be a guess."""
+    out: dict[str, str] = {}
+    for target in targets:
+        vias = [u for u in graph.successors(last) if u not in avoid and target in graph.successors(u)]
+        if len(vias) == 1:
+            out[target] = vias[0]
+    return out
+
+
 def generate_subgraph(selected: Sequence[str], graph: ApiGraph, scorer: CandidateScorer, *, beam_width: int = 3,
-                      restart: bool = False) -> OrderedPlan:
-    """Order ``selected`` into a chain whose every link is a graph edge."""
+                      restart: bool = False, bridge: bool = False) -> OrderedPlan:
+    """Order ``selected`` into a chain whose every link is a graph edge (``bridge``: see the module text)."""
     selected = list(dict.fromkeys(selected))
     unknown = [v for v in selected if not graph.has_api(v)]
     if unknown:
         raise ValueError(f"selected vertices are not in graph {graph.graph_id!r}: {unknown}")
+    chosen = set(selected)
     beams = [_Beam()]
     for _ in range(len(selected)):
         grown: list[_Beam] = []
@@ -70,18 +90,29 @@ def generate_subgraph(selected: Sequence[str], graph: ApiGraph, scorer: Candidat
                 grown.append(beam)
                 continue
             candidates, joined = _allowed(beam, selected, graph, restart)
+            vias: dict[str, str] = {}
+            if bridge and beam.path and not joined:
+                remaining = [v for v in selected if v not in beam.path]
+                vias = single_bridges(beam.path[-1], remaining, graph, avoid=[*beam.path, *selected])
+                if vias:
+                    candidates, joined = list(vias), True
             if not candidates:
                 grown.append(_Beam(beam.path, beam.links, beam.score, closed=True))
                 continue
             scores = list(scorer(beam.path, candidates))
             for vertex, score in zip(candidates, scores, strict=True):
-                links = beam.links + ([(beam.path[-1], vertex)] if joined else [])
-                grown.append(_Beam(beam.path + [vertex], links, beam.score + float(score)))
-        # Coverage first (a dropped API is worse than an unlikely order), then the summed log-score.
-        beams = sorted(grown, key=lambda b: (len(b.path), b.score), reverse=True)[:beam_width]
+                hops = [vias[vertex], vertex] if vertex in vias else [vertex]
+                chain = [beam.path[-1], *hops] if joined else hops
+                links = beam.links + list(pairwise(chain))
+                grown.append(_Beam(beam.path + hops, links, beam.score + float(score)))
+        # Coverage of the selection first (a dropped API is worse than an unlikely order), then fewer
+        # inserted vertices, then the summed log-score.
+        beams = sorted(grown, key=lambda b: (sum(v in chosen for v in b.path), -len(b.path), b.score),
+                       reverse=True)[:beam_width]
     best = beams[0]
     return OrderedPlan(nodes=tuple(best.path), links=tuple(best.links),
-                       dropped=tuple(v for v in selected if v not in best.path))
+                       dropped=tuple(v for v in selected if v not in best.path),
+                       bridged=tuple(v for v in best.path if v not in chosen))
 
 
 def dfs_order(selected: Sequence[str], graph: ApiGraph, priority: Mapping[str, float]) -> OrderedPlan:

@@ -17,6 +17,7 @@ import torch
 
 from server.llm.base import LLMBackend
 from server.planner.arguments import fill_args
+from server.planner.exemplars import ExemplarIndex
 from server.planner.live_commands import LiveCommandDetector
 from server.planner.llmeg.checkpoint import PlannerCheckpoint
 from server.planner.llmeg.features import CachedFeatures
@@ -70,7 +71,7 @@ def llm_order_scorer(llm: LLMBackend, request: str, subtasks: Sequence[str]) -> 
 def order_selection(selector: GraphSelector, selection: Selection, mode: OrderMode, *, request: str,
                     subtasks: Sequence[str], llm: LLMBackend | None, beam_width: int = 3,
                     restart: bool = False, transition: TransitionScore | None = None,
-                    transition_weight: float = 0.0, restart_anywhere: bool = False) -> OrderedPlan:
+                    transition_weight: float = 0.0, restart_anywhere: bool = False, bridge: bool = False) -> OrderedPlan:
     """The selected APIs as a chain inside the graph, by the ordering ``mode`` names.
 
     - ``dfs``: the paper's "w/o subgraph" walk, most probable first;
@@ -78,7 +79,9 @@ def order_selection(selector: GraphSelector, selection: Selection, mode: OrderMo
     - ``llm``: the same, plus the LLM's score for each allowed next API (needs ``llm``);
     - ``joint``: one API per subtask, chosen and ordered together along edges (ignores the set); with
       ``transition``, a weighted prior on which API follows which joins the score; ``restart_anywhere``
-      lets a subtask start a new chain even when one of its candidates could follow (benchmarks only).
+      lets a subtask start a new chain even when one of its candidates could follow (benchmarks only);
+    - ``bridge`` (``aligned`` and ``llm``): join a stuck chain to a selected API through the one API the
+      graph puts between them (``order.generate_subgraph``).
     """
     graph = selector.graph
     if mode == "joint":
@@ -89,7 +92,7 @@ def order_selection(selector: GraphSelector, selection: Selection, mode: OrderMo
     scorer = alignment_scorer(selector.step_log_probs(selection))
     if mode == "llm" and llm is not None and len(selection.selected) > 1:
         scorer = combined_scorer([(1.0, scorer), (1.0, llm_order_scorer(llm, request, subtasks))])
-    return generate_subgraph(selection.selected, graph, scorer, beam_width=beam_width, restart=restart)
+    return generate_subgraph(selection.selected, graph, scorer, beam_width=beam_width, restart=restart, bridge=bridge)
 
 
 class LLMEGPlanner:
@@ -97,7 +100,8 @@ class LLMEGPlanner:
 
     def __init__(self, llm: LLMBackend, graph: ApiGraph, checkpoint: PlannerCheckpoint, features: CachedFeatures, *,
                  max_subtasks: int, subtask_tokens: int, order: OrderMode = "llm", beam_width: int = 3,
-                 detect_live_commands: bool = True, decompose_adapter: str = "base") -> None:
+                 detect_live_commands: bool = True, decompose_adapter: str = "base",
+                 exemplars: ExemplarIndex | None = None, shots: int = 3, bridge: bool = False) -> None:
         checkpoint.check_graph(graph)
         self.llm = llm
         self.graph = graph
@@ -110,12 +114,18 @@ class LLMEGPlanner:
         self.live = LiveCommandDetector(llm, graph) if detect_live_commands else None
         #: The knowledge adapter the decomposition uses when a call names none (settings: planner.decompose_adapter).
         self.decompose_adapter = llm.resolve_adapter(decompose_adapter) or "base"
+        #: Where the decomposition's worked examples come from: None, the fixed ones in ``subtasks``; else
+        #: the ``shots`` training requests nearest to each request (settings: planner.decompose_shots).
+        self.exemplars = exemplars
+        self.shots = shots
+        #: Insert the one API the graph requires between two selected ones (settings: planner.bridge_gaps).
+        self.bridge = bridge
         self.method = f"{METHOD}:{order}" + ("" if self.decompose_adapter == "base" else f"+adapter:{self.decompose_adapter}")
 
     # -- the stages ------------------------------------------------------------------------------
     def order(self, request: str, subtasks: Sequence[str], selection: Selection) -> OrderedPlan:
         return order_selection(self.selector, selection, self.order_mode, request=request, subtasks=subtasks,
-                               llm=self.llm, beam_width=self.beam_width)
+                               llm=self.llm, beam_width=self.beam_width, bridge=self.bridge)
 
     def subtask_for(self, selection: Selection, subtasks: Sequence[str], api: str) -> str:
         """The subtask that asked for ``api`` most strongly (its arguments are read from that one)."""
@@ -135,8 +145,9 @@ class LLMEGPlanner:
         if check_live and self.live is not None and (api := self.live.detect(request)) is not None:
             return live_control_output(self.graph, request, api, self.method, (time.perf_counter() - t0) * 1e3)
         t1 = time.perf_counter()
+        examples = None if self.exemplars is None else [(e.request, e.steps) for e in self.exemplars.nearest(request, self.shots)]
         subtasks, raw = decompose(self.llm, request, limit=self.max_subtasks, max_new_tokens=self.subtask_tokens,
-                                  adapter=adapter or self.decompose_adapter)
+                                  adapter=adapter or self.decompose_adapter, examples=examples)
         subtasks = subtasks or [request]
         t2 = time.perf_counter()
         inputs = step_inputs(self.selector.features, request, subtasks, remember=False)
