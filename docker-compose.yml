@@ -49,7 +49,7 @@ services:
     environment:
       USPILOT_REDIS_URL: redis://redis:6379/0
       USPILOT_LLM__BACKEND: embedded
-      USPILOT_LLM__DTYPE: bfloat16
+      USPILOT_LLM__DTYPE: auto  # bf16 where the CPU runs it natively, else float32
       USPILOT_LLM__TORCH_THREADS: "1"
       # JSON list of {"name", "role": viewer|operator, "sha256"}; hashes only, never the tokens.
       USPILOT_AUTH__TOKENS: ${USPILOT_AUTH__TOKENS:?set USPILOT_AUTH__TOKENS in the shell or in .env to a JSON list of token hashes - see deployments/README.md section Tokens}

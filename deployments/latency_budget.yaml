@@ -24,7 +24,7 @@ target:
   cpu_cores: 2
   env:
     USPILOT_LLM__BACKEND: embedded
-    USPILOT_LLM__DTYPE: bfloat16
+    USPILOT_LLM__DTYPE: auto
     USPILOT_LLM__TORCH_THREADS: "1"
 
 defaults:

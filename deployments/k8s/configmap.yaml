@@ -20,7 +20,7 @@ data:
   USPILOT_HOST: 0.0.0.0
   USPILOT_PORT: "8000"
   USPILOT_LLM__BACKEND: embedded
-  USPILOT_LLM__DTYPE: bfloat16
+  USPILOT_LLM__DTYPE: auto  # bf16 where the CPU runs it natively (AMX, AVX512-BF16), else float32
   USPILOT_LLM__TORCH_THREADS: "1"
   # Browser front-ends allowed to call the API (JSON list). Replace with your console's origin.
   USPILOT_CORS_ORIGINS: '["https://console.uspilot.example"]'

@@ -96,7 +96,7 @@ def run_baselines_bench(probes: Path = DEFAULT_PROBES) -> dict:
     llm = get_backend(settings.llm)
     graph = load_shipped_graph(settings.planner.graph)
     return {
-        "model": llm.name, "dtype": settings.llm.dtype, "probes": str(probes),
+        "model": llm.name, "dtype": str(getattr(llm, "dtype", settings.llm.dtype)).removeprefix("torch."), "probes": str(probes),
         "router": bench_router(llm, _rows(probes / "routing.jsonl")),
         "selection": bench_selection(llm, graph, _rows(probes / "subtask_api.jsonl")),
         "live_commands": bench_live(llm, graph, _rows(probes / "live_commands.jsonl")),

@@ -30,13 +30,13 @@ _PREFIX_CACHE_SIZE = 8
 class HFCausalLM(LLMBackend):
     """Backend over ``transformers.AutoModelForCausalLM`` loaded from a local folder."""
 
-    def __init__(self, model_dir: Path, *, name: str, dtype: str = "bfloat16", device: str = "cpu",
+    def __init__(self, model_dir: Path, *, name: str, dtype: str = "auto", device: str = "cpu",
                  max_new_tokens: int = 160, max_input_tokens: int = 2048, attn_implementation: str = "eager",
                  prompt_lookup_tokens: int = 0) -> None:
         self.name = name
         self.model_dir = Path(model_dir)
-        self.dtype = _DTYPES[dtype]
         self.device = torch.device(device)
+        self.dtype = _DTYPES[resolve_dtype(dtype, self.device)]
         #: Left-padded batched generation is exact only where bf16 is native (see ``native_bf16``).
         self.batched_generation_ok = self.dtype != torch.bfloat16 or native_bf16(self.device)
         self.max_new_tokens = max_new_tokens
@@ -346,6 +346,19 @@ class _ContextBatch:
     mask: torch.Tensor
     lengths: torch.Tensor
     last_logp: torch.Tensor
+
+
+def resolve_dtype(dtype: str, device: torch.device) -> str:
+    """``dtype`` as named, or for "auto" bfloat16 where it is native (``native_bf16``) and float32 elsewhere.
+
+    Why: emulated bf16 is the slow path. On an AVX2-only EPYC a /plan took 24 s in bf16 and 3.8 s in
+    float32 (same three requests, one thread); on the AMX machine bf16 was ~2.3x faster than float32.
+    """
+    if dtype == "auto":
+        return "bfloat16" if native_bf16(device) else "float32"
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype {dtype!r} is not one of auto, {', '.join(_DTYPES)}")
+    return dtype
 
 
 def native_bf16(device: torch.device) -> bool:
