@@ -244,7 +244,8 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
     try:
         checkpoint = PlannerCheckpoint.load(path)
         features = build_features(checkpoint.features, llm, settings.llm.cache_dir)  # type: ignore[arg-type]
-        exemplars = (ExemplarIndex.from_file(resolve_project_path(cfg.exemplars), features)
+        exemplars = (ExemplarIndex.from_file(resolve_project_path(cfg.exemplars), features,
+                                             skip_single=live_control_apis(graph))
                      if cfg.decompose_shots == "retrieved" else None)
         return LLMEGPlanner(llm, graph, checkpoint, features, max_subtasks=cfg.max_subtasks,
                             subtask_tokens=cfg.subtask_tokens, order=cfg.order, beam_width=cfg.beam_width,

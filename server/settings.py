@@ -36,8 +36,10 @@ class LLMSettings(BaseModel):
     gguf_file: str = "SmolLM2-135M-Instruct.Q4_1.gguf"
     #: Where the dequantised safetensors copy of a GGUF model is kept so later loads take seconds.
     cache_dir: Path = Field(default_factory=_default_cache_dir)
-    #: bf16 measured ~2.3x faster than fp32 for batched forwards on this AMX-BF16 CPU (uspilot bench llm).
-    dtype: Literal["float32", "bfloat16", "float16"] = "bfloat16"
+    #: "auto": bfloat16 where the CPU (AVX512-BF16/AMX) or a GPU runs it natively, ~2.3x faster than fp32
+    #: there (uspilot bench llm); float32 elsewhere, where torch emulates bf16 (a /plan: 24 s bf16 vs
+    #: 3.8 s fp32 on an AVX2-only EPYC). ``server.llm.hf_causal.resolve_dtype``.
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
     device: str = "cpu"
     #: "eager" attention: on this CPU, bf16 SDPA garbles left-padded rows in batched generation
     #: ("What is the capital of France?" → "L'Étoile, la Marseillaise, …" when batched) while eager
@@ -102,13 +104,16 @@ class PlannerSettings(BaseModel):
     #: The decomposition's worked examples: "fixed" (four hand-written ones) or "retrieved" (the
     #: ``decompose_shots_k`` Instruction Set train requests nearest to each request, MiniLM cosine;
     #: ``server.planner.exemplars``). The file is read once at start-up; a relative path is taken from
-    #: the working directory, else from the project root.
-    decompose_shots: Literal["fixed", "retrieved"] = "fixed"
-    decompose_shots_k: int = Field(default=3, ge=1, le=8)
+    #: the working directory, else from the project root. "retrieved", 5, by measurement on the val
+    #: split (60 requests, exact chain / with arguments): fixed 0.75 / 0.35, retrieved k=3 0.75 / 0.57,
+    #: k=5 0.78 / 0.58, k=8 0.78 / 0.55 and slower (docs/understanding.md).
+    decompose_shots: Literal["fixed", "retrieved"] = "retrieved"
+    decompose_shots_k: int = Field(default=5, ge=1, le=8)
     exemplars: Path = Path("data/instructions/instruction_set.jsonl")
     #: Insert the one API the graph puts between two selected APIs when the chain cannot go on without it
     #: ("Publish report" right after "Execute robotic scanning" gets the segmentation the graph requires).
-    bridge_gaps: bool = False
+    #: Val split, fixed examples: exact chain 0.75 -> 0.82.
+    bridge_gaps: bool = True
 
 
 class AnswerSettings(BaseModel):

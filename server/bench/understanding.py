@@ -144,6 +144,9 @@ def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: in
     report: dict[str, Any] = {"model": services.llm.name, "adapters": list(services.llm.adapters),
                               "route_method": services.router.method, "planner": services.planner.method,
                               "decompose_adapter": getattr(services.planner, "decompose_adapter", "base"),
+                              "decompose_shots": "retrieved" if getattr(services.planner, "exemplars", None) else "fixed",
+                              "bridge_gaps": bool(getattr(services.planner, "bridge", False)),
+                              "dtype": str(getattr(services.llm, "dtype", "")).removeprefix("torch."),
                               "limit": limit, "sections": list(sections)}
     t0 = time.perf_counter()
     if "router" in sections:

@@ -77,7 +77,9 @@ def qa_answers(section: dict[str, Any]) -> str:
 
 def markdown_tables(report: dict[str, Any]) -> str:
     out = [(f"Model `{report['model']}`, adapters loaded: {', '.join(report['adapters']) or 'none'}; "
-           f"decomposition adapter {report.get('decompose_adapter', 'base')}; limit {report['limit']}; "
+           f"decomposition adapter {report.get('decompose_adapter', 'base')}, examples "
+           f"{report.get('decompose_shots', 'fixed')}, bridges {'on' if report.get('bridge_gaps') else 'off'}; "
+           f"dtype {report.get('dtype') or '?'}; limit {report['limit']}; "
            f"{report['seconds']} s.\n")]
     if "router" in report:
         out += ["### Router table\n", router_table(report["router"]), ""]

@@ -67,10 +67,17 @@ def qualifier_value(texts: Sequence[str], values: Sequence[Any], qualified: Any)
 
 def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api: str,
               carried: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Arguments for ``api`` from its subtask, in this order for an enumerated one: the value the
-    subtask names verbatim; else the value an earlier step of the same plan chose for a parameter of
-    the same name (``carried``, updated here), since one examination is of one organ: a vague
-    "Segment the area" after "detect the gallbladder" means the gallbladder; else the likelihood choice.
+    """Arguments for ``api`` from its subtask, in this order for an enumerated one: the one value the
+    request itself names verbatim; else the value the subtask names verbatim; else the value an earlier
+    step of the same plan chose for a parameter of the same name (``carried``, updated here), since one
+    examination is of one organ: a vague "Segment the area" after "detect the gallbladder" means the
+    gallbladder; else the likelihood choice.
+
+    The request comes first because the subtask is the model's paraphrase of it. A 135M model copies
+    its nearest worked example, organ and all: "Bladder volume pre-TURP, results to urology" came out as
+    "detect the kidney area … report to nephrology" (11 of the unseen-organ plans on the test split
+    scanned the kidney for a bladder). A request that names two values ("the liver, then the spleen")
+    leaves the choice to each step's subtask.
     """
     schema = graph.spec(api).params
     required = set(schema.get("required", []))
@@ -80,7 +87,9 @@ def fill_args(chooser: Chooser, graph: ApiGraph, request: str, subtask: str, api
         if "x-qualifies" in prop:
             continue  # after the value it qualifies
         if "enum" in prop:
-            value = verbatim_value(subtask, prop["enum"])
+            value = verbatim_value(request, prop["enum"])
+            if value is None:
+                value = verbatim_value(subtask, prop["enum"])
             if value is None and carried is not None and carried.get(name) in prop["enum"]:
                 value = carried[name]
             if value is None:

@@ -11,7 +11,7 @@ request. Only the train split is indexed, so the evaluation requests (test split
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +35,14 @@ class Exemplar:
     steps: str
 
 
-def read_exemplars(path: Path, split: str = EXEMPLAR_SPLIT) -> list[Exemplar]:
-    """The (request, step text) pairs of one split of an Instruction Set file, in file order."""
+def read_exemplars(path: Path, split: str = EXEMPLAR_SPLIT, skip_single: Collection[str] = ()) -> list[Exemplar]:
+    """The (request, step text) pairs of one split of an Instruction Set file, in file order.
+
+    ``skip_single``: APIs whose one-step chains are left out. The planner passes the live controls: the
+    live check has already ruled them out for any request that reaches the decomposition, and shown
+    as the nearest example "That hurts → decrease the force" turned a symptom ("I couldn't feel my
+    hand") into a force change.
+    """
     if not path.is_file():
         raise ExemplarError(f"{path} not found: the decomposition examples come from the Instruction Set "
                             "(`uspilot data build`), or set USPILOT_PLANNER__DECOMPOSE_SHOTS=fixed")
@@ -50,6 +56,9 @@ def read_exemplars(path: Path, split: str = EXEMPLAR_SPLIT) -> list[Exemplar]:
             raise ExemplarError(f"{path}:{number}: not JSON ({exc.msg})") from None
         steps = str(row.get("output", "")).strip()
         if row.get("split") != split or not row.get("instruction") or not steps.startswith(STEP_OPENING):
+            continue
+        chain = [c.get("api") for c in row.get("api") or [] if isinstance(c, dict)]
+        if len(chain) == 1 and chain[0] in skip_single:
             continue
         out.append(Exemplar(request=str(row["instruction"]).strip(), steps=steps))
     if not out:
@@ -67,8 +76,9 @@ class ExemplarIndex:
         self._vectors = torch.nn.functional.normalize(features.encode([e.request for e in self.exemplars]), dim=-1)
 
     @classmethod
-    def from_file(cls, path: Path, features: CachedFeatures, split: str = EXEMPLAR_SPLIT) -> ExemplarIndex:
-        return cls(read_exemplars(path, split), features)
+    def from_file(cls, path: Path, features: CachedFeatures, split: str = EXEMPLAR_SPLIT,
+                  skip_single: Collection[str] = ()) -> ExemplarIndex:
+        return cls(read_exemplars(path, split, skip_single), features)
 
     def nearest(self, request: str, k: int) -> list[Exemplar]:
         """The ``k`` most similar exemplars, least similar first: the model copies the most recent example,

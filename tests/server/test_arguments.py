@@ -62,6 +62,21 @@ def test_a_vague_later_step_keeps_the_organ_an_earlier_step_chose(ultrasound_gra
     assert chooser.asked == ["organ"] and alone == {"organ": "carotid_artery"}  # no plan context: the chooser
 
 
+def test_the_value_the_request_names_beats_the_subtasks_paraphrase(ultrasound_graph: ApiGraph) -> None:
+    """The subtask copied its worked example's kidney and nephrology; the request named the bladder and
+    urology, and the plan must scan and report what was asked."""
+    chooser = RecordingChooser()
+    request = "Bladder volume pre-TURP, results to urology."
+    detect = fill_args(chooser, ultrasound_graph, request, "Use camera to detect the kidney area on the flank",
+                       "detect_organ")
+    report = fill_args(chooser, ultrasound_graph, request, "Publish report to nephrology department", "publish_report")
+    assert detect == {"organ": "bladder"} and report == {"department": "urology"} and chooser.asked == []
+    # Two organs in the request: each step's own subtask decides.
+    both = fill_args(chooser, ultrasound_graph, "Scan the liver, then the spleen", "Segment spleen from the image",
+                     "segment_organ")
+    assert both == {"organ": "spleen"}
+
+
 @pytest.mark.parametrize(("text", "organ", "expected"), [
     ("Scan the patient's left kidney", "kidney", "left"),
     ("scan the LEFT carotid artery please", "carotid_artery", "left"),  # the organ's first word is enough

@@ -33,6 +33,16 @@ def test_only_train_rows_with_a_step_text_become_examples(tmp_path: Path) -> Non
     assert [(e.request, e.steps) for e in got] == [("Scan the liver.", "Step 1. Execute robotic scanning. Step 2. Done")]
 
 
+def test_live_control_examples_can_be_left_out(tmp_path: Path) -> None:
+    rows = [{"instruction": "That hurts!", "output": "Step 1. Decrease the contact force. Step 2. Done", "split": "train",
+             "api": [{"api": "decrease_force", "args": {}}]},
+            {"instruction": "Freeze it.", "output": "Step 1. Freeze the image. Step 2. Done", "split": "train",
+             "api": [{"api": "freeze_image", "args": {}}]}]
+    path = _write(tmp_path / "set.jsonl", rows)
+    assert len(read_exemplars(path)) == 2
+    assert [e.request for e in read_exemplars(path, skip_single={"decrease_force", "interrupt"})] == ["Freeze it."]
+
+
 def test_a_broken_or_empty_file_is_refused_with_the_reason(tmp_path: Path) -> None:
     with pytest.raises(ExemplarError, match="not found"):
         read_exemplars(tmp_path / "absent.jsonl")

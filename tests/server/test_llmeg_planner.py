@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pytest
 
+from server.bench.understanding_success import load_rows
+from server.planner.live_commands import live_control_apis
 from server.planner.llmeg.planner import LLMEGPlanner, ReplanError
 from server.services import Services, build_planner
 from server.settings import Settings
@@ -55,6 +57,37 @@ def test_a_named_side_reaches_the_plan_and_an_unnamed_one_is_left_to_the_robot(s
     assert detect and detect[0].args == {"organ": "carotid_artery", "side": "left"}
     plain = services.plan(SCAN)
     assert all("side" not in s.args for s in plain.plan.steps)
+
+
+def test_the_default_decomposition_shows_the_nearest_training_requests(services: Services,
+                                                                       planner: LLMEGPlanner) -> None:
+    """The shipped settings retrieve the examples: a liver request is shown liver decompositions (the
+    fixed examples' carotid, with its linear probe, used to be copied onto abdomens), the plan takes the
+    curvilinear probe, and no live control (handled before decomposition) is ever shown as an example."""
+    assert planner.exemplars is not None and planner.shots == 5 and planner.bridge
+    text = "can i get an ultrasound of my liver please"
+    shots = planner.exemplars.nearest(text, planner.shots)
+    assert "liver" in shots[-1].steps.lower()
+    live = set(live_control_apis(services.graph))
+    live_requests = {r["instruction"].strip() for r in load_rows(split="train")
+                     if len(r["api"]) == 1 and r["api"][0]["api"] in live}
+    assert live_requests and not live_requests & {e.request for e in planner.exemplars.exemplars}
+    result = services.plan(text)
+    assert result.valid, result.violations
+    calls = {s.api: s.args for s in result.plan.steps}
+    assert calls.get("change_probe") == {"probe": "curvilinear"}
+    assert calls.get("detect_organ", {}).get("organ") == "liver"
+
+
+def test_a_missing_exemplar_file_is_a_clear_error(services: Services, tmp_path) -> None:
+    from server.llm import ModelNotAvailableError
+
+    settings = Settings(planner={"exemplars": tmp_path / "none.jsonl"}, llm=services.settings.llm)
+    with pytest.raises(ModelNotAvailableError, match="DECOMPOSE_SHOTS=fixed"):
+        build_planner(settings, services.llm, services.graph)
+    fixed = Settings(planner={"exemplars": tmp_path / "none.jsonl", "decompose_shots": "fixed"},
+                     llm=services.settings.llm)
+    assert build_planner(fixed, services.llm, services.graph).exemplars is None
 
 
 def test_prompted_baseline_stays_selectable(services: Services) -> None:
