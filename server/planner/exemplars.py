@@ -10,7 +10,6 @@ request. Only the train split is indexed, so the evaluation requests (test split
 
 from __future__ import annotations
 
-import json
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import torch
 
 from server.planner.llmeg.features import CachedFeatures
+from server.planner.samples import DatasetFormatError, read_jsonl_objects
 from server.planner.subtasks import STEP_OPENING
 
 #: The split the examples come from: the one the planner and adapters were trained on.
@@ -46,14 +46,12 @@ def read_exemplars(path: Path, split: str = EXEMPLAR_SPLIT, skip_single: Collect
     if not path.is_file():
         raise ExemplarError(f"{path} not found: the decomposition examples come from the Instruction Set "
                             "(`uspilot data build`), or set USPILOT_PLANNER__DECOMPOSE_SHOTS=fixed")
+    try:
+        rows = read_jsonl_objects(path)
+    except DatasetFormatError as exc:
+        raise ExemplarError(str(exc)) from None
     out: list[Exemplar] = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ExemplarError(f"{path}:{number}: not JSON ({exc.msg})") from None
+    for row in rows:
         steps = str(row.get("output", "")).strip()
         if row.get("split") != split or not row.get("instruction") or not steps.startswith(STEP_OPENING):
             continue

@@ -91,7 +91,7 @@ def mask_tool_names(step: str, tools: Sequence[str]) -> str:
     return text.strip()
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+def read_jsonl_objects(path: Path) -> list[dict[str, Any]]:
     try:
         lines = path.read_text(encoding="utf-8").split("\n")
     except OSError as exc:
@@ -155,9 +155,9 @@ def load_taskplan_folder(folder: str | Path) -> PlanDataset:
     tools = graph.names()
     masked_rows = {}
     if (folder / "steps_masked.jsonl").is_file():
-        masked_rows = {str(r["id"]): list(r["task_steps_masked"]) for r in _read_jsonl(folder / "steps_masked.jsonl")}
+        masked_rows = {str(r["id"]): list(r["task_steps_masked"]) for r in read_jsonl_objects(folder / "steps_masked.jsonl")}
     samples = {}
-    for row in _read_jsonl(data_path):
+    for row in read_jsonl_objects(data_path):
         sample = _sample_from_taskbench_row(row, masked_rows.get(str(row.get("id"))), tools, data_path)
         samples[sample.id] = sample
     test_ids: list[str] = []
@@ -186,7 +186,7 @@ def load_instruction_set(path: str | Path, graph: ApiGraph) -> PlanDataset:
     path = Path(path)
     samples: dict[str, PlanSample] = {}
     splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
-    for row in _read_jsonl(path):
+    for row in read_jsonl_objects(path):
         try:
             calls = row["api"]
             nodes = tuple(str(c["api"]) for c in calls)

@@ -48,7 +48,7 @@ def test_a_broken_or_empty_file_is_refused_with_the_reason(tmp_path: Path) -> No
         read_exemplars(tmp_path / "absent.jsonl")
     broken = tmp_path / "broken.jsonl"
     broken.write_text('{"instruction": "a", "output": "Step 1. Done", "split": "train"}\n{oops\n', encoding="utf-8")
-    with pytest.raises(ExemplarError, match=r"broken.jsonl:2: not JSON"):
+    with pytest.raises(ExemplarError, match=r"broken.jsonl:2 is not valid JSON"):
         read_exemplars(broken)
     only_test = _write(tmp_path / "test.jsonl", [{"instruction": "a", "output": "Step 1. Done", "split": "test"}])
     with pytest.raises(ExemplarError, match="no 'train' rows"):
