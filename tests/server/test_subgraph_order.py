@@ -46,7 +46,8 @@ def test_generated_plans_only_use_graph_edges(case: tuple[ApiGraph, list[str], i
     _check(graph, selected, out.nodes, out.links, out.bridged)
     if not bridge:
         assert not out.bridged
-    assert set(out.nodes) | set(out.dropped) == set(selected)
+    assert (set(out.nodes) - set(out.bridged)) | set(out.dropped) == set(selected)
+    assert not set(out.nodes) & set(out.dropped)
     if restart:
         assert not out.dropped, "with restarts every selected vertex is placed"
     else:
