@@ -45,7 +45,8 @@ COPY shared/ shared/
 COPY server/ server/
 COPY robot_agent/ robot_agent/
 COPY graphs/ graphs/
-# The project's request texts: the voice loop builds its domain language model from them (POST /voice/transcribe).
+# The project's data: the voice loop builds its domain language model from the request texts (POST /voice/transcribe),
+# and the planner shows the Instruction Set's nearest train requests as worked examples (planner.exemplars).
 COPY data/ data/
 RUN pip install --no-cache-dir -c constraints.txt .
 
