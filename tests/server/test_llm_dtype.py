@@ -7,6 +7,7 @@ import torch
 
 from server.llm.base import LLMBackend
 from server.llm.hf_causal import native_bf16, resolve_dtype
+from server.settings import Settings
 
 
 def test_auto_follows_the_hardware_and_named_dtypes_pass_through() -> None:
@@ -18,7 +19,8 @@ def test_auto_follows_the_hardware_and_named_dtypes_pass_through() -> None:
         resolve_dtype("int8", cpu)
 
 
-def test_the_default_backend_runs_in_the_resolved_dtype(llm: LLMBackend) -> None:
-    want = getattr(torch, resolve_dtype("auto", torch.device("cpu")))
+def test_the_backend_runs_in_the_resolved_dtype(llm: LLMBackend, settings: Settings) -> None:
+    """The configured dtype ("auto" unless USPILOT_LLM__DTYPE says otherwise) is the one the weights hold."""
+    want = getattr(torch, resolve_dtype(settings.llm.dtype, torch.device("cpu")))
     assert llm.dtype == want
     assert next(llm.model.parameters()).dtype == want
