@@ -41,6 +41,11 @@ class LLMSettings(BaseModel):
     #: 3.8 s fp32 on an AVX2-only EPYC). ``server.llm.hf_causal.resolve_dtype``.
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
     device: str = "cpu"
+    #: The router's feature forward (the blocks below layer n−L, shared with the live head) on int8
+    #: weight copies: "auto" does it on a CPU running float32, where that forward is bound by reading the
+    #: weights (38.6 → 20.6 ms p50 on the AVX2 EPYC); "none" keeps the model's own blocks.
+    #: ``server.llm.hf_causal.resolve_feature_quantization``.
+    feature_quantization: Literal["auto", "none", "int8"] = "auto"
     #: "eager" attention: on this CPU, bf16 SDPA garbles left-padded rows in batched generation
     #: ("What is the capital of France?" → "L'Étoile, la Marseillaise, …" when batched) while eager
     #: answers "Paris" and runs as fast (277 vs 288 ms for a batch of 8). GPUs may prefer "sdpa".

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from server.llm import get_backend
+from server.llm.base import compute_dtype
 from server.planner.live_commands import LiveCommandDetector
 from server.planner.selection import make_chooser
 from server.router.prompted import PromptedRouter
@@ -96,7 +97,7 @@ def run_baselines_bench(probes: Path = DEFAULT_PROBES) -> dict:
     llm = get_backend(settings.llm)
     graph = load_shipped_graph(settings.planner.graph)
     return {
-        "model": llm.name, "dtype": str(getattr(llm, "dtype", settings.llm.dtype)).removeprefix("torch."), "probes": str(probes),
+        "model": llm.name, "dtype": compute_dtype(llm) or settings.llm.dtype, "probes": str(probes),
         "router": bench_router(llm, _rows(probes / "routing.jsonl")),
         "selection": bench_selection(llm, graph, _rows(probes / "subtask_api.jsonl")),
         "live_commands": bench_live(llm, graph, _rows(probes / "live_commands.jsonl")),

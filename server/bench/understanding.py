@@ -24,6 +24,7 @@ from server.bench.understanding_qa import heldout, load_qa, run_qa
 from server.bench.understanding_router import eval_sample, score_method
 from server.bench.understanding_success import load_rows, run_success
 from server.llm.adapters.lora import QA_LORA_METHOD, SHIPPED_QA_LORA, LoraCheckpoint, lora_backend
+from server.llm.base import compute_dtype, feature_precision
 from server.router.hidden_state import CLASSES, HiddenStateRouter, RouterCheckpoint
 from server.router.hidden_state import SHIPPED as ROUTER_SHIPPED
 from server.router.prompted import PromptedRouter
@@ -146,7 +147,7 @@ def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: in
                               "decompose_adapter": getattr(services.planner, "decompose_adapter", "base"),
                               "decompose_shots": "retrieved" if getattr(services.planner, "exemplars", None) else "fixed",
                               "bridge_gaps": bool(getattr(services.planner, "bridge", False)),
-                              "dtype": str(getattr(services.llm, "dtype", "")).removeprefix("torch."),
+                              "dtype": compute_dtype(services.llm), "features": feature_precision(services.llm),
                               "limit": limit, "sections": list(sections)}
     t0 = time.perf_counter()
     if "router" in sections:

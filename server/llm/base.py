@@ -137,3 +137,15 @@ def cut_at_stop(text: str, stop: Sequence[str]) -> str:
         if i != -1:
             cut = min(cut, i)
     return text[:cut]
+
+
+def compute_dtype(llm: LLMBackend) -> str:
+    """The dtype an in-process backend computes in ("float32", "bfloat16"), "" for a remote one: for reports."""
+    return str(getattr(llm, "dtype", "")).removeprefix("torch.")
+
+
+def feature_precision(llm: LLMBackend) -> str:
+    """What the router's features were computed in: "int8" when the lower blocks run on int8 copies
+    (``llm.feature_quantization``), else the compute dtype. Recorded beside every trained head, since a
+    head serves best on the features it was trained on."""
+    return "int8" if getattr(llm, "feature_int8", False) else compute_dtype(llm)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from typing import Any
 
 import torch
 
@@ -13,6 +14,13 @@ _lock = threading.Lock()
 _loaded: dict[str, LLMBackend] = {}
 
 
+def _hf_options(cfg: LLMSettings) -> dict[str, Any]:
+    """The settings an in-process model takes, the same for the embedded model and a local checkpoint."""
+    return {"dtype": cfg.dtype, "device": cfg.device, "max_new_tokens": cfg.max_new_tokens,
+            "max_input_tokens": cfg.max_input_tokens, "attn_implementation": cfg.attn_implementation,
+            "prompt_lookup_tokens": cfg.prompt_lookup_tokens, "feature_quantization": cfg.feature_quantization}
+
+
 def load_backend(cfg: LLMSettings) -> LLMBackend:
     """A fresh backend for ``cfg`` (use :func:`get_backend` to share one per process)."""
     torch.set_num_threads(cfg.torch_threads)
@@ -21,10 +29,8 @@ def load_backend(cfg: LLMSettings) -> LLMBackend:
         from server.llm.hf_causal import HFCausalLM
 
         gguf = locate_gguf(cfg.gguf_package, cfg.gguf_file)
-        return _with_adapters(HFCausalLM(
-            ensure_converted(gguf, cfg.cache_dir), name=f"embedded:{gguf.stem}", dtype=cfg.dtype, device=cfg.device,
-            max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens,
-            attn_implementation=cfg.attn_implementation, prompt_lookup_tokens=cfg.prompt_lookup_tokens), cfg)
+        return _with_adapters(HFCausalLM(ensure_converted(gguf, cfg.cache_dir), name=f"embedded:{gguf.stem}",
+                                         **_hf_options(cfg)), cfg)
     if cfg.backend == "hf":
         from server.llm.hf_causal import HFCausalLM
 
@@ -32,10 +38,7 @@ def load_backend(cfg: LLMSettings) -> LLMBackend:
             raise ModelNotAvailableError(
                 f"USPILOT_LLM__MODEL_PATH={cfg.model_path} is not a Hugging Face checkpoint folder "
                 "(it needs config.json and weights; download one with `huggingface-cli download`)")
-        return _with_adapters(HFCausalLM(
-            cfg.model_path, name=f"hf:{cfg.model_path.name}", dtype=cfg.dtype, device=cfg.device,
-            max_new_tokens=cfg.max_new_tokens, max_input_tokens=cfg.max_input_tokens,
-            attn_implementation=cfg.attn_implementation, prompt_lookup_tokens=cfg.prompt_lookup_tokens), cfg)
+        return _with_adapters(HFCausalLM(cfg.model_path, name=f"hf:{cfg.model_path.name}", **_hf_options(cfg)), cfg)
     from server.llm.openai_http import OpenAICompatibleLLM
 
     return OpenAICompatibleLLM(cfg.openai_base_url, cfg.openai_model, cfg.openai_api_key, cfg.openai_timeout_s,

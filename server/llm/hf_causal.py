@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import threading
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,13 +33,17 @@ class HFCausalLM(LLMBackend):
 
     def __init__(self, model_dir: Path, *, name: str, dtype: str = "auto", device: str = "cpu",
                  max_new_tokens: int = 160, max_input_tokens: int = 2048, attn_implementation: str = "eager",
-                 prompt_lookup_tokens: int = 0) -> None:
+                 prompt_lookup_tokens: int = 0, feature_quantization: str = "none") -> None:
         self.name = name
         self.model_dir = Path(model_dir)
         self.device = torch.device(device)
         self.dtype = _DTYPES[resolve_dtype(dtype, self.device)]
         #: Left-padded batched generation is exact only where bf16 is native (see ``native_bf16``).
         self.batched_generation_ok = self.dtype != torch.bfloat16 or native_bf16(self.device)
+        #: Whether hidden states below the top run through int8 copies of the lower blocks (see
+        #: ``resolve_feature_quantization``); the copies are made on first use, kept in ``_int8_blocks``.
+        self.feature_int8 = resolve_feature_quantization(feature_quantization, self.dtype, self.device)
+        self._int8_blocks: list[torch.nn.Module] = []
         self.max_new_tokens = max_new_tokens
         self.max_input_tokens = max_input_tokens
         self.prompt_lookup_tokens = prompt_lookup_tokens
@@ -83,6 +88,7 @@ class HFCausalLM(LLMBackend):
         twin._lock = threading.Lock()
         twin._prefix_cache = OrderedDict()
         twin._contexts_cache = OrderedDict()
+        twin._int8_blocks = []
         twin.adapter_bank = None
         return twin
 
@@ -154,7 +160,12 @@ class HFCausalLM(LLMBackend):
         enc = self._encode(texts, "right")
         with self._lock, torch.inference_mode():
             if max(resolved) < n and self._decoder_stack() is not None:
-                by_layer = self._states_below_top(enc, max(resolved))
+                upto = max(resolved)
+                blocks = self._feature_blocks(upto)
+                if blocks is None or len(texts) == 1:
+                    by_layer = self._states_below_top(enc, upto if blocks is None else blocks)
+                else:
+                    by_layer = self._rows_below_top(enc, blocks)
             else:
                 by_layer = self.model(**enc, output_hidden_states=True, use_cache=False).hidden_states
         states = torch.stack([by_layer[layer] for layer in resolved])
@@ -167,8 +178,9 @@ class HFCausalLM(LLMBackend):
             return base
         return None
 
-    def _states_below_top(self, enc: dict[str, torch.Tensor], upto: int) -> list[torch.Tensor]:
-        """Hidden states 0..upto from running only the first ``upto`` blocks.
+    def _states_below_top(self, enc: dict[str, torch.Tensor], upto: int | Sequence[torch.nn.Module]
+                          ) -> list[torch.Tensor]:
+        """Hidden states 0..k from running only the first k blocks (``upto``: k, or the k blocks to run).
 
         The router reads layer n−L (6 of 30 here): the top blocks and the vocabulary projection
         would be most of the forward spent on nothing. The loop is the decoder's own forward,
@@ -178,17 +190,51 @@ class HFCausalLM(LLMBackend):
 
         base = self._decoder_stack()
         assert base is not None
+        blocks = base.layers[:upto] if isinstance(upto, int) else upto
         hidden = base.embed_tokens(enc["input_ids"])
         position_ids = torch.arange(hidden.shape[1], device=hidden.device).unsqueeze(0)
         mask = create_causal_mask(config=base.config, inputs_embeds=hidden, attention_mask=enc["attention_mask"],
                                   cache=None, position_ids=position_ids)
         rotary = base.rotary_emb(hidden, position_ids=position_ids)
         states = [hidden]
-        for block in base.layers[:upto]:
+        for block in blocks:
             hidden = block(hidden, attention_mask=mask, position_embeddings=rotary, position_ids=position_ids,
                            cache=None, use_cache=False)
             states.append(hidden)
         return states
+
+    def _rows_below_top(self, enc: dict[str, torch.Tensor], blocks: Sequence[torch.nn.Module]) -> list[torch.Tensor]:
+        """``_states_below_top`` one row at a time, unpadded, re-padded on the right with zeros.
+
+        Why: dynamic int8 quantises each input tensor with one scale, so in a batch a row's features
+        would depend on its neighbours and their padding; alone, they depend on its text only.
+        """
+        lengths = enc["attention_mask"].sum(dim=1).tolist()
+        width = enc["input_ids"].shape[1]
+        rows = [self._states_below_top({"input_ids": ids[None, :k], "attention_mask": m[None, :k]}, blocks)
+                for ids, m, k in zip(enc["input_ids"], enc["attention_mask"], lengths, strict=True)]
+        return [torch.cat([torch.nn.functional.pad(r[layer], (0, 0, 0, width - r[layer].shape[1])) for r in rows])
+                for layer in range(len(blocks) + 1)]
+
+    def _feature_blocks(self, upto: int) -> list[torch.nn.Module] | None:
+        """The int8 copies of the first ``upto`` blocks (made once, on first use), or None for the model's own.
+
+        None unless ``feature_int8``, and for blocks at or above the first adapted layer: a copy would
+        not carry the adapters' hooks. Called under ``self._lock``. torch marks its quantised-tensor API
+        deprecated (pytorch#184982) and warns on each copy; torch is pinned (2.13.0) and a test holds the
+        path working, so the warning is silenced here rather than repeated in every log.
+        """
+        base = self._decoder_stack()
+        first_adapted = self.adapter_bank.first_layer if self.adapter_bank is not None else self.num_layers
+        if not self.feature_int8 or base is None or upto > first_adapted:
+            return None
+        from torch.ao.quantization import quantize_dynamic
+
+        for block in base.layers[len(self._int8_blocks):upto]:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", (UserWarning, DeprecationWarning))
+                self._int8_blocks.append(quantize_dynamic(copy.deepcopy(block), {torch.nn.Linear}, dtype=torch.qint8))
+        return self._int8_blocks[:upto]
 
     # -- generation --------------------------------------------------------------------------------
     def generate(self, prompts: Sequence[str], max_new_tokens: int | None = None,
@@ -359,6 +405,24 @@ def resolve_dtype(dtype: str, device: torch.device) -> str:
     if dtype not in _DTYPES:
         raise ValueError(f"dtype {dtype!r} is not one of auto, {', '.join(_DTYPES)}")
     return dtype
+
+
+def resolve_feature_quantization(mode: str, dtype: torch.dtype, device: torch.device) -> bool:
+    """Whether the router's feature forward (the blocks below layer n−L) runs on int8 weight copies.
+
+    Why: that forward reads a few tokens, so it is bound by reading the float32 weights, not by
+    arithmetic. On the AVX2-only EPYC with one thread, int8 copies of the 6 blocks took a feature
+    forward from 38.6 to 20.6 ms p50 (pooled features at cosine 0.998 to float32's), which is what
+    brings /route inside its 30 ms budget there. "auto": int8 on a CPU running float32 (where bf16 is
+    native the bf16 weights are half the bytes already); "int8" asks for it and needs float32.
+    """
+    if mode not in ("auto", "none", "int8"):
+        raise ValueError(f"feature_quantization {mode!r} is not one of auto, none, int8")
+    if mode == "auto":
+        return device.type == "cpu" and dtype == torch.float32
+    if mode == "int8" and (device.type != "cpu" or dtype != torch.float32):
+        raise ValueError("feature_quantization int8 runs on a CPU in float32 (set dtype=float32 and device=cpu)")
+    return mode == "int8"
 
 
 def native_bf16(device: torch.device) -> bool:
