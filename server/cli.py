@@ -406,6 +406,7 @@ def train_live_cmd(
     threshold_precision: Annotated[float, typer.Option(min=0.0, max=1.0,
                                                        help="Live precision on val the threshold keeps.")] = 0.98,
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+    sentence: Annotated[bool, typer.Option(help="Add the all-MiniLM-L6-v2 sentence vector to the features.")] = True,
 ) -> None:
     """Train the live-command head on the router's features; writes the checkpoint and a metrics JSON beside it."""
     from server.llm import get_backend
@@ -423,7 +424,8 @@ def train_live_cmd(
     except FileNotFoundError as exc:
         _fail(str(exc))
     ckpt = train_live(get_backend(settings.llm), rows, layer=RouterCheckpoint.load(router_path).layer, probes=probes,
-                      seed=seed, epochs=epochs, threshold_precision=threshold_precision, out=out or LIVE_SHIPPED)
+                      seed=seed, epochs=epochs, threshold_precision=threshold_precision, out=out or LIVE_SHIPPED,
+                      sentence=sentence)
     _emit(ckpt.metrics)
 
 

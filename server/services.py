@@ -270,6 +270,8 @@ def build_services(settings: Settings, batch_observer: BatchObserver | None = No
     graph = load_shipped_graph(settings.planner.graph)
     cache = FeatureCache()
     router = build_router(settings, llm, cache)
+    if isinstance(router, HiddenStateRouter) and (prepare := getattr(llm, "prepare_features", None)) is not None:
+        prepare(router.checkpoint.layer)
     live_head = build_live_head(settings, llm, graph, router, cache)
     return Services(
         settings=settings, llm=llm, graph=graph, router=router,

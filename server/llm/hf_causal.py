@@ -216,6 +216,11 @@ class HFCausalLM(LLMBackend):
         return [torch.cat([torch.nn.functional.pad(r[layer], (0, 0, 0, width - r[layer].shape[1])) for r in rows])
                 for layer in range(len(blocks) + 1)]
 
+    def prepare_features(self, layer: int) -> None:
+        """Make the int8 copies for ``layer`` now (at start-up), not inside the first request that reads it."""
+        with self._lock:
+            self._feature_blocks(layer)
+
     def _feature_blocks(self, upto: int) -> list[torch.nn.Module] | None:
         """The int8 copies of the first ``upto`` blocks (made once, on first use), or None for the model's own.
 

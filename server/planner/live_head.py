@@ -9,6 +9,14 @@ forward between them, and the noisy-channel ``LiveCommandDetector`` (one scoring
 five live APIs. ``detect`` answers the API only when the top class is a live API held with at least
 the threshold calibrated at training time (``uspilot train live``, server/train/live.py); otherwise
 None, and the request goes the normal way (router, then planner).
+
+A checkpoint with ``sentence_dim`` > 0 also reads the request's all-MiniLM-L6-v2 vector beside those
+features. Why: layer 6 of a 135M model keeps the topic of "more pressure" / "less pressure" and loses
+the direction. Measured on the same int8 features and splits, the head alone (served decision, before
+the detector's fallback) naming the exact API of the live commands: LLM features only, val 0.69–0.73
+and test 0.67–0.72 (seeds 0–2); with the sentence vector scaled by 10, val 0.82–0.84, test 0.77–0.81;
+by 30 (chosen on val), val 0.89–0.91, test 0.79–0.85 (seeds 0–1); by 100, val 0.91, test 0.83 with
+three "press more gently by N newtons" read as increase_force. No non-live val text fired at 10 or 30.
 """
 
 from __future__ import annotations
@@ -20,7 +28,8 @@ from pathlib import Path
 import torch
 
 from server.llm.base import LLMBackend
-from server.router.hidden_state import FeatureCache, RouterMLP, router_features
+from server.llm.sentence_encoder import SentenceEncoder, get_sentence_encoder
+from server.router.hidden_state import MAX_CHARS, FeatureCache, RouterMLP, router_features
 
 METHOD = "live-head-mlp"
 NONE = "none"
@@ -28,6 +37,10 @@ LIVE_CLASSES = (NONE, "interrupt", "continue", "increase_force", "decrease_force
 #: The APIs that make the robot stop or press less: a stop request mapped to any of them is safe.
 STOP_DIRECTION = frozenset({"interrupt", "emergency_stop", "decrease_force"})
 SHIPPED = Path(__file__).resolve().parent / "weights" / "live_head.pt"
+#: The unit-norm sentence vector is scaled before it joins the LLM features (per-dimension std ~0.9,
+#: norm ~140), so the MLP's input LayerNorm does not shrink its 384 dimensions to nothing; 30 was best
+#: on val of 1, 10, 30 and 100 (module docstring). A checkpoint keeps the scale it was trained with.
+SENTENCE_SCALE = 30.0
 
 
 @dataclass
@@ -39,6 +52,13 @@ class LiveHeadCheckpoint:
     classes: tuple[str, ...] = LIVE_CLASSES
     state_dict: dict = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
+    #: The sentence vector's size appended to the LLM features (0: LLM features only, older checkpoints).
+    sentence_dim: int = 0
+    sentence_scale: float = SENTENCE_SCALE
+
+    @property
+    def input_size(self) -> int:
+        return self.hidden_size + self.sentence_dim
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -48,6 +68,16 @@ class LiveHeadCheckpoint:
     def load(cls, path: Path) -> LiveHeadCheckpoint:
         raw = torch.load(path, map_location="cpu", weights_only=True)
         return cls(**{**raw, "classes": tuple(raw["classes"])})
+
+
+def head_features(llm_features: torch.Tensor, texts: Sequence[str], encoder: SentenceEncoder | None,
+                  scale: float = SENTENCE_SCALE) -> torch.Tensor:
+    """The head's input: the router's pooled LLM features, with the scaled sentence vector beside them
+    when there is an encoder. One function for training and serving, so both see the same input."""
+    if encoder is None:
+        return llm_features
+    sentence = encoder.encode([t[:MAX_CHARS] for t in texts]).to(llm_features.dtype)
+    return torch.cat([llm_features, scale * sentence], dim=-1)
 
 
 @dataclass(frozen=True)
@@ -65,7 +95,8 @@ class LiveCommandHead:
     method = METHOD
 
     def __init__(self, llm: LLMBackend, checkpoint: LiveHeadCheckpoint, cache: FeatureCache | None = None,
-                 apis: Sequence[str] | None = None, stop_threshold: float | None = None) -> None:
+                 apis: Sequence[str] | None = None, stop_threshold: float | None = None,
+                 encoder: SentenceEncoder | None = None) -> None:
         if checkpoint.hidden_size != llm.hidden_size:
             raise ValueError(f"live-head checkpoint expects hidden size {checkpoint.hidden_size}, the model has "
                              f"{llm.hidden_size}: train one with `uspilot train live`")
@@ -74,14 +105,21 @@ class LiveCommandHead:
         unknown = set(checkpoint.classes[1:]) - set(apis) if apis is not None else set()
         if unknown:
             raise ValueError(f"live-head classes {sorted(unknown)} are not live-control APIs of this graph")
+        if checkpoint.sentence_dim and encoder is None:
+            encoder = get_sentence_encoder()
+        if encoder is not None and checkpoint.sentence_dim != encoder.dim:
+            raise ValueError(f"live-head checkpoint expects a {checkpoint.sentence_dim}-d sentence vector, the "
+                             f"encoder gives {encoder.dim}: train one with `uspilot train live`")
         self.llm = llm
         self.checkpoint = checkpoint
+        #: The sentence encoder the checkpoint reads (None: LLM features only).
+        self.encoder = encoder if checkpoint.sentence_dim else None
         self.classes = checkpoint.classes
         self.cache = cache
         #: Stop-direction classes may fire below the calibrated threshold: see :meth:`decide`.
         self.stop_threshold = checkpoint.threshold if stop_threshold is None else min(stop_threshold,
                                                                                       checkpoint.threshold)
-        self.mlp = RouterMLP(checkpoint.hidden_size, n_classes=len(checkpoint.classes))
+        self.mlp = RouterMLP(checkpoint.input_size, n_classes=len(checkpoint.classes))
         self.mlp.load_state_dict(checkpoint.state_dict)
         self.mlp.eval()
 
@@ -95,8 +133,10 @@ class LiveCommandHead:
 
     def features(self, texts: Sequence[str]) -> torch.Tensor:
         if self.cache is not None:
-            return self.cache.features(self.llm, texts, self.layer)
-        return router_features(self.llm, texts, self.layer)
+            pooled = self.cache.features(self.llm, texts, self.layer)
+        else:
+            pooled = router_features(self.llm, texts, self.layer)
+        return head_features(pooled, texts, self.encoder, self.checkpoint.sentence_scale)
 
     def probabilities(self, texts: Sequence[str]) -> torch.Tensor:
         """(len(texts), len(classes)) class probabilities."""

@@ -13,7 +13,9 @@ Data (all shipped in the project):
   stop-direction (interrupt, emergency_stop, decrease_force) versus motion-direction (continue,
   increase_force) versus none.
 
-Features are computed once (the LLM is frozen; texts sorted by length, batches of 32), then the MLP
+Features are computed once (the LLM and the sentence encoder are frozen; texts sorted by length, batches
+of 32; with ``sentence``, the default, each text's all-MiniLM-L6-v2 vector joins its pooled LLM features,
+see ``server.planner.live_head``), then the MLP
 trains (200 epochs, AdamW, lr 1e-3) on a class-weighted cross entropy: each class weighs
 n_max / n_class (fully balanced), so the ~350 live rows are not drowned by ~2,450 ``none`` rows; on val
 in a trial on layer-20 features this beat square-root weights and 60 epochs (val live exact accuracy at
@@ -44,8 +46,16 @@ from pathlib import Path
 import torch
 from rich.progress import track
 
-from server.llm.base import LLMBackend
-from server.planner.live_head import LIVE_CLASSES, NONE, STOP_DIRECTION, LiveHeadCheckpoint
+from server.llm.base import LLMBackend, feature_precision
+from server.llm.sentence_encoder import get_sentence_encoder
+from server.planner.live_head import (
+    LIVE_CLASSES,
+    NONE,
+    SENTENCE_SCALE,
+    STOP_DIRECTION,
+    LiveHeadCheckpoint,
+    head_features,
+)
 from server.router.hidden_state import FEATURE_BATCH, MAX_CHARS, RouterMLP, router_features
 
 REPO_DATA = Path(__file__).resolve().parents[2] / "data"
@@ -217,8 +227,10 @@ def fit_mlp(x: torch.Tensor, y: torch.Tensor, *, hidden: int, epochs: int, lr: f
 
 def train_live(llm: LLMBackend, rows: list[dict], *, layer: int, probes: list[dict] | None = None, seed: int = 0,
                epochs: int = 200, lr: float = 1e-3, threshold_precision: float = 0.98,
-               phrases: Sequence[str] = PHRASES, out: Path | None = None) -> LiveHeadCheckpoint:
-    """Train, calibrate on val, evaluate on test (and the probes); save when ``out`` is given."""
+               phrases: Sequence[str] = PHRASES, out: Path | None = None, sentence: bool = True) -> LiveHeadCheckpoint:
+    """Train, calibrate on val, evaluate on test (and the probes); save when ``out`` is given.
+
+    ``sentence``: the all-MiniLM-L6-v2 vector joins the LLM features (``live_head.head_features``)."""
     probes = probes or []
     rng = random.Random(seed)
     by_split = {s: [r for r in rows if r["split"] == s] for s in ("train", "val", "test")}
@@ -228,7 +240,8 @@ def train_live(llm: LLMBackend, rows: list[dict], *, layer: int, probes: list[di
     t0 = time.perf_counter()
     texts = [r["text"] for s in ("train", "val", "test") for r in by_split[s]]
     texts += [p["text"] for p in probes] + list(phrases)
-    feats = sorted_features(llm, texts, layer)
+    encoder = get_sentence_encoder() if sentence else None
+    feats = head_features(sorted_features(llm, texts, layer), texts, encoder)
     feature_s = time.perf_counter() - t0
     cuts, k = {}, 0
     for s in ("train", "val", "test"):
@@ -238,7 +251,7 @@ def train_live(llm: LLMBackend, rows: list[dict], *, layer: int, probes: list[di
     gold = {s: [LIVE_CLASSES.index(r["label"]) for r in by_split[s]] for s in by_split}
 
     t1 = time.perf_counter()
-    mlp = fit_mlp(cuts["train"], torch.tensor(gold["train"]), hidden=llm.hidden_size, epochs=epochs, lr=lr,
+    mlp = fit_mlp(cuts["train"], torch.tensor(gold["train"]), hidden=feats.shape[1], epochs=epochs, lr=lr,
                   seed=seed)
     train_s = time.perf_counter() - t1
     with torch.inference_mode():
@@ -249,7 +262,9 @@ def train_live(llm: LLMBackend, rows: list[dict], *, layer: int, probes: list[di
 
     train_texts = {_normal(r["text"]) for r in by_split["train"]}
     metrics = {
-        "layer": layer, "seed": seed, "epochs": epochs, "threshold": round(threshold, 4),
+        "layer": layer, "features": feature_precision(llm), "sentence_dim": encoder.dim if encoder else 0,
+        "sentence_scale": SENTENCE_SCALE,
+        "seed": seed, "epochs": epochs, "threshold": round(threshold, 4),
         "threshold_rule": f"lowest val confidence keeping live precision >= {threshold_precision} (exact, or "
                           f"stop-direction for a stop-direction request), floor {THRESHOLD_FLOOR}",
         "n": {s: len(by_split[s]) for s in by_split},
@@ -268,7 +283,8 @@ def train_live(llm: LLMBackend, rows: list[dict], *, layer: int, probes: list[di
     if phrases:
         metrics["phrases"] = _phrase_report(p_phrase, list(phrases), threshold)
     ckpt = LiveHeadCheckpoint(layer=layer, hidden_size=llm.hidden_size, threshold=threshold, model_name=llm.name,
-                              classes=LIVE_CLASSES, state_dict=mlp.state_dict(), metrics=metrics)
+                              classes=LIVE_CLASSES, state_dict=mlp.state_dict(), metrics=metrics,
+                              sentence_dim=encoder.dim if encoder else 0, sentence_scale=SENTENCE_SCALE)
     if out is not None:
         ckpt.save(out)
         out.with_suffix(".metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")

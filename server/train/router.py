@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from rich.progress import track
 
-from server.llm.base import LLMBackend
+from server.llm.base import LLMBackend, feature_precision
 from server.router.hidden_state import CLASSES, MAX_CHARS, RouterCheckpoint, RouterMLP, router_features
 
 ABSTAIN_QUANTILE = 0.02
@@ -95,7 +95,8 @@ def train_router(llm: LLMBackend, rows: list[dict], *, layer: int, seed: int = 0
     pred = [int(p.argmax()) for p in p_test]
     accepted = [i for i, p in enumerate(p_test) if float(p.max()) >= threshold]
     metrics = {
-        "layer": layer, "seed": seed, "epochs": epochs, "n_train": len(train), "n_calibration": len(calib),
+        "layer": layer, "features": feature_precision(llm), "seed": seed, "epochs": epochs, "n_train": len(train),
+        "n_calibration": len(calib),
         "n_test": len(test), "test_classes": dict(Counter(r["class"] for r in test)),
         "accuracy": round(sum(g == p for g, p in zip(gold, pred, strict=True)) / len(test), 4),
         "intent_accuracy": round(sum((g == 2) == (p == 2) for g, p in zip(gold, pred, strict=True)) / len(test), 4),

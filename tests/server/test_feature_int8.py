@@ -7,6 +7,8 @@ import torch
 
 from server.llm.base import LLMBackend
 from server.llm.hf_causal import HFCausalLM, resolve_feature_quantization
+from server.router.hidden_state import HiddenStateRouter
+from server.services import Services
 
 CPU, GPU = torch.device("cpu"), torch.device("cuda")
 TEXTS = ["Scan the left kidney, please.", "What does an echogenic liver mean?", "stop",
@@ -66,3 +68,14 @@ def test_layers_at_or_above_the_adapters_take_the_models_own_blocks(llm: LLMBack
     above = llm.hidden_states(TEXTS[:2], [first + 1])
     assert torch.equal(above.states[0], full[first + 1])
     assert len(llm._int8_blocks) == before
+
+
+@pytest.mark.model
+def test_start_up_makes_the_copies_the_router_reads(services: Services) -> None:
+    """The copies are made while the services are built, not inside the first /route."""
+    llm = services.llm
+    assert isinstance(services.router, HiddenStateRouter)
+    if llm.feature_int8:  # type: ignore[attr-defined]
+        assert len(llm._int8_blocks) >= services.router.checkpoint.layer  # type: ignore[attr-defined]
+    else:
+        assert llm._int8_blocks == []  # type: ignore[attr-defined]

@@ -48,8 +48,14 @@ def test_shipped_checkpoint_describes_itself(services: Services) -> None:
     assert ckpt.classes == LIVE_CLASSES and ckpt.hidden_size == services.llm.hidden_size
     assert isinstance(services.router, HiddenStateRouter) and ckpt.layer == services.router.checkpoint.layer
     assert 0.5 <= ckpt.threshold <= 1.0
-    test = ckpt.metrics["test"]  # confident fires are right; the rest falls back to the detector
-    assert test["live_precision"] >= 0.98 and test["live_recall"] > 0.4 and test["false_live_rate_questions"] < 0.05
+    # It reads the sentence vector beside the LLM features, and says which features it was trained on.
+    assert ckpt.sentence_dim == 384 and ckpt.metrics["sentence_dim"] == 384
+    assert ckpt.metrics["features"] in ("int8", "float32", "bfloat16")
+    # Confident fires are right (the threshold keeps 0.98 on val; on test the two wrong fires both press
+    # less), no stop request moves the probe, and the rest falls back to the detector.
+    test = ckpt.metrics["test"]
+    assert test["live_precision"] >= 0.95 and test["live_recall"] > 0.7 and test["stop_requests_to_motion"] == 0
+    assert test["false_live_rate_questions"] < 0.05 and test["false_live_rate_examination"] < 0.01
 
 
 def test_shipped_head_maps_live_commands_and_leaves_the_rest(head: LiveCommandHead) -> None:
@@ -121,6 +127,18 @@ def test_training_runs_end_to_end(services: Services, tmp_path: Path) -> None:
     assert "false_live_rate_questions" in ckpt.metrics["test"] and ckpt.metrics["probes"]["n"] == 4
     reloaded = LiveCommandHead(services.llm, LiveHeadCheckpoint.load(out))
     assert reloaded.probabilities(["stop"]).shape == (1, len(LIVE_CLASSES))
+    assert ckpt.sentence_dim == reloaded.encoder.dim == 384  # type: ignore[union-attr]
+    assert reloaded.features(["stop"]).shape == (1, services.llm.hidden_size + 384)
+
+    plain = train_live(services.llm, small, layer=20, epochs=2, phrases=(), sentence=False)
+    assert plain.sentence_dim == 0 and plain.input_size == services.llm.hidden_size
+    assert LiveCommandHead(services.llm, plain).encoder is None
+
+
+def test_a_head_refuses_an_encoder_of_another_size(services: Services, head: LiveCommandHead) -> None:
+    ckpt = dataclasses.replace(head.checkpoint, sentence_dim=head.checkpoint.sentence_dim + 1)
+    with pytest.raises(ValueError, match="sentence vector"):
+        LiveCommandHead(services.llm, ckpt)
 
 
 def test_stop_direction_fires_below_the_strict_threshold_motion_does_not(head: LiveCommandHead) -> None:

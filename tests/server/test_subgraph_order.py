@@ -114,7 +114,7 @@ def _chain_graph(edges: list[tuple[str, str]]) -> ApiGraph:
 
 def test_a_gap_the_graph_fills_one_way_only_is_bridged() -> None:
     graph = _chain_graph([("scan", "segment"), ("segment", "report"), ("scan", "doppler")])
-    prefer_given_order = lambda path, candidates: [-float(["scan", "report"].index(c)) for c in candidates]  # noqa: E731
+    prefer_given_order = lambda path, candidates: [-float(["scan", "report"].index(c)) for c in candidates]
     without = generate_subgraph(["scan", "report"], graph, prefer_given_order)
     assert without.nodes == ("scan",) and without.dropped == ("report",) and not without.bridged
     out = generate_subgraph(["scan", "report"], graph, prefer_given_order, bridge=True)
@@ -142,7 +142,7 @@ def test_the_ultrasound_report_after_a_scan_gets_its_segmentation() -> None:
 
     graph = load_shipped_graph("ultrasound")
     asked = ["change_probe", "detect_organ", "execute_robot", "publish_report"]
-    in_order = lambda path, candidates: [-float(asked.index(c)) for c in candidates]  # noqa: E731
+    in_order = lambda path, candidates: [-float(asked.index(c)) for c in candidates]
     out = generate_subgraph(asked, graph, in_order, bridge=True)
     assert out.nodes == ("change_probe", "detect_organ", "execute_robot", "segment_organ", "publish_report")
     assert out.bridged == ("segment_organ",)
