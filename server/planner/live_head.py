@@ -146,10 +146,11 @@ class LiveCommandHead:
     def decide(self, probs: torch.Tensor) -> LiveDecision:
         """The two errors cost differently. Reading "ouch, that hurts" as nothing leaves a patient in
         pain under a pressing probe; reading a request as "pause" or "gentler" at worst pauses a scan.
-        So interrupt / emergency_stop / decrease_force fire at ``stop_threshold`` (0.9 by default: on
-        the test split stop recall 0.78, against 0.67 at 0.99 and less at the calibrated 0.9999, with
-        no false stop on 1,025 non-live rows and none on a continue/press-harder request), while
-        continue and increase_force, which move the probe, keep the strict calibrated threshold."""
+        So interrupt / emergency_stop / decrease_force fire at ``stop_threshold`` (0.9 by default, set
+        for the first head: stop recall 0.78 on its test split against 0.67 at 0.99). The head with the
+        sentence vector: stop recall 0.84 of 55 at 0.9 against 0.80 at its calibrated 0.9691, with one
+        false stop on 1,025 non-live rows and one on a press-harder request ("Up the force a little.").
+        Continue and increase_force, which move the probe, keep the strict calibrated threshold."""
         k = int(probs.argmax())
         label, confidence = self.classes[k], float(probs[k])
         needed = self.stop_threshold if label in STOP_DIRECTION else self.threshold
