@@ -417,9 +417,10 @@ def resolve_feature_quantization(mode: str, dtype: torch.dtype, device: torch.de
 
     Why: that forward reads a few tokens, so it is bound by reading the float32 weights, not by
     arithmetic. On the AVX2-only EPYC with one thread, int8 copies of the 6 blocks took a feature
-    forward from 38.6 to 20.6 ms p50 (pooled features at cosine 0.998 to float32's), which is what
-    brings /route inside its 30 ms budget there. "auto": int8 on a CPU running float32 (where bf16 is
-    native the bf16 weights are half the bytes already); "int8" asks for it and needs float32.
+    forward from 38.6 to 20.6 ms p50 (pooled features at cosine 0.997 to float32's, mean of 1,111
+    texts), and /route over HTTP from 50.0 to 31.9 ms p50 in back-to-back runs (docs/benchmarks.md).
+    "auto": int8 on a CPU running float32 (where bf16 is native the bf16 weights are half the bytes
+    already); "int8" asks for it and needs float32.
     """
     if mode not in ("auto", "none", "int8"):
         raise ValueError(f"feature_quantization {mode!r} is not one of auto, none, int8")
