@@ -192,6 +192,8 @@ class HFCausalLM(LLMBackend):
         assert base is not None
         blocks = base.layers[:upto] if isinstance(upto, int) else upto
         hidden = base.embed_tokens(enc["input_ids"])
+        if not isinstance(upto, int):
+            hidden = hidden.float()  # the int8 copies run in float32 whatever the model's dtype
         position_ids = torch.arange(hidden.shape[1], device=hidden.device).unsqueeze(0)
         mask = create_causal_mask(config=base.config, inputs_embeds=hidden, attention_mask=enc["attention_mask"],
                                   cache=None, position_ids=position_ids)
@@ -238,7 +240,8 @@ class HFCausalLM(LLMBackend):
         for block in base.layers[len(self._int8_blocks):upto]:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", (UserWarning, DeprecationWarning))
-                self._int8_blocks.append(quantize_dynamic(copy.deepcopy(block), {torch.nn.Linear}, dtype=torch.qint8))
+                self._int8_blocks.append(quantize_dynamic(copy.deepcopy(block).float(), {torch.nn.Linear},
+                                                          dtype=torch.qint8))
         return self._int8_blocks[:upto]
 
     # -- generation --------------------------------------------------------------------------------
@@ -419,15 +422,18 @@ def resolve_feature_quantization(mode: str, dtype: torch.dtype, device: torch.de
     arithmetic. On the AVX2-only EPYC with one thread, int8 copies of the 6 blocks took a feature
     forward from 38.6 to 20.6 ms p50 (pooled features at cosine 0.997 to float32's, mean of 1,111
     texts), and /route over HTTP from 50.0 to 31.9 ms p50 in back-to-back runs (docs/benchmarks.md).
-    "auto": int8 on a CPU running float32 (where bf16 is native the bf16 weights are half the bytes
-    already); "int8" asks for it and needs float32.
+    The copies run in float32 from a float32 copy of each block, so a bf16 model's features are the
+    float32 model's up to bf16 rounding, which the int8 steps swamp. So a router or live head trained on
+    one CPU serves the same features on another, whichever dtype ``auto`` picked there. Read with the
+    int8-trained live head, bf16 features had turned "Back off 2 newtons." into increase_force (a test).
+    "auto": int8 on any CPU, none on a GPU; "int8" needs a CPU.
     """
     if mode not in ("auto", "none", "int8"):
         raise ValueError(f"feature_quantization {mode!r} is not one of auto, none, int8")
     if mode == "auto":
-        return device.type == "cpu" and dtype == torch.float32
-    if mode == "int8" and (device.type != "cpu" or dtype != torch.float32):
-        raise ValueError("feature_quantization int8 runs on a CPU in float32 (set dtype=float32 and device=cpu)")
+        return device.type == "cpu"
+    if mode == "int8" and device.type != "cpu":
+        raise ValueError("feature_quantization int8 runs on a CPU (set device=cpu)")
     return mode == "int8"
 
 

@@ -168,11 +168,16 @@ class LiveCommandHead:
 def safe_fallback(decision: LiveDecision, detected: str | None) -> str | None:
     """What the noisy-channel detector's pick may become when the head leaned live but below its
     threshold. Errors may only fall on the safe side (pause, stop, press less): a head leaning to a
-    stop-direction control gets that control whatever the detector says, and a probe-moving control
-    (continue, increase_force) is taken only when head and detector agree. Measured on the understanding
-    bench before this rule: "Back off 2 newtons." became increase_force and "Abort!" a whole scan."""
+    stop-direction control gets that control whatever the detector says, the detector's own
+    stop-direction pick is taken, and a probe-moving control (continue, increase_force) never comes
+    from here: only the head's confident decision moves the probe. Why: the head leans increase_force
+    (0.86) on "Back off 2 newtons.", and in bf16 the detector agreed, so the earlier rule (a motion
+    pick when head and detector agree) pressed harder on a request to press less. Replayed on the
+    test split's 40 single commands the stricter rule costs two right motion picks ("Harder please.",
+    "Crank the force up five newtons."), and none on val. Before any of this, measured on the
+    understanding bench: "Back off 2 newtons." became increase_force and "Abort!" a whole scan."""
     if detected in STOP_DIRECTION:
         return detected
     if decision.label in STOP_DIRECTION:
         return decision.label
-    return detected if detected is not None and detected == decision.label else None
+    return None

@@ -15,14 +15,14 @@ TEXTS = ["Scan the left kidney, please.", "What does an echogenic liver mean?", 
          "Take a picture of the thyroid and send it to endocrinology, then park the arm."]
 
 
-def test_auto_quantizes_only_a_float32_cpu_model_and_int8_refuses_the_rest() -> None:
+def test_auto_quantizes_on_any_cpu_and_int8_refuses_a_gpu() -> None:
     assert resolve_feature_quantization("auto", torch.float32, CPU) is True
-    assert resolve_feature_quantization("auto", torch.bfloat16, CPU) is False
+    assert resolve_feature_quantization("auto", torch.bfloat16, CPU) is True  # the same features on every CPU
     assert resolve_feature_quantization("auto", torch.float32, GPU) is False
     assert resolve_feature_quantization("none", torch.float32, CPU) is False
-    assert resolve_feature_quantization("int8", torch.float32, CPU) is True
-    with pytest.raises(ValueError, match="float32"):
-        resolve_feature_quantization("int8", torch.bfloat16, CPU)
+    assert resolve_feature_quantization("int8", torch.bfloat16, CPU) is True
+    with pytest.raises(ValueError, match="CPU"):
+        resolve_feature_quantization("int8", torch.bfloat16, GPU)
     with pytest.raises(ValueError, match="not one of"):
         resolve_feature_quantization("int4", torch.float32, CPU)
 

@@ -173,7 +173,7 @@ def test_route_agrees_with_plan_on_a_live_command(services: Services) -> None:
 
 def test_the_fallback_errs_only_toward_stopping() -> None:
     """Below the head's threshold the noisy-channel detector decides, but never toward a probe-moving
-    control the head did not lean to, and a head leaning to stop gets its stop."""
+    control (only the head's confident decision moves the probe), and a head leaning to stop gets its stop."""
     from server.planner.live_head import LiveDecision, safe_fallback
 
     lean_less = LiveDecision(label="decrease_force", confidence=0.67, api=None)
@@ -181,15 +181,23 @@ def test_the_fallback_errs_only_toward_stopping() -> None:
     assert safe_fallback(lean_less, None) == "decrease_force"
     assert safe_fallback(LiveDecision("emergency_stop", 0.73, None), None) == "emergency_stop"  # "Abort!"
     lean_more = LiveDecision(label="increase_force", confidence=0.54, api=None)
-    assert safe_fallback(lean_more, "increase_force") == "increase_force"  # both agree
+    # Even when both lean to press harder: in bf16 they did so for "Back off 2 newtons."
+    assert safe_fallback(lean_more, "increase_force") is None
     assert safe_fallback(lean_more, "continue") is None  # a probe-moving pick the head did not make
     assert safe_fallback(lean_more, None) is None
     assert safe_fallback(lean_more, "interrupt") == "interrupt"  # the detector may always err safe
     assert {"increase_force", "continue"}.isdisjoint(STOP_DIRECTION)
 
 
-@pytest.mark.parametrize(("text", "api"), [("Back off 2 newtons.", "decrease_force"), ("Abort!", "emergency_stop")])
-def test_uncertain_stop_requests_through_the_pipeline(services: Services, text: str, api: str) -> None:
-    """Found by `uspilot bench understanding`: these once became increase_force and a whole scan."""
-    result = services.plan(text)
-    assert [s.api for s in result.plan.steps] == [api] and result.route.intent == Intent.robot
+def test_uncertain_stop_requests_through_the_pipeline(services: Services) -> None:
+    """Found by `uspilot bench understanding`: these once became increase_force and a whole scan.
+
+    "Abort!" must stop. "Back off 2 newtons." must never press harder. The head leans increase_force
+    on it (0.86, below its threshold), so what it becomes is up to the detector: decrease_force in
+    float32, and in bf16 (where the detector agrees with the head) the normal route, a plan an
+    operator must still approve."""
+    result = services.plan("Abort!")
+    assert [s.api for s in result.plan.steps] == ["emergency_stop"] and result.route.intent == Intent.robot
+    backoff = [s.api for s in services.plan("Back off 2 newtons.").plan.steps]
+    assert backoff and not {"increase_force", "continue"} & set(backoff)
+    assert len(backoff) > 1 or backoff[0] in STOP_DIRECTION
