@@ -42,8 +42,9 @@ class LLMSettings(BaseModel):
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
     device: str = "cpu"
     #: The router's feature forward (the blocks below layer n−L, shared with the live head) on int8
-    #: weight copies: "auto" does it on a CPU running float32, where that forward is bound by reading the
-    #: weights (38.6 → 20.6 ms p50 on the AVX2 EPYC); "none" keeps the model's own blocks.
+    #: weight copies made from float32: "auto" does it on any CPU (that forward is bound by reading the
+    #: weights: 38.6 → 20.6 ms p50 on the AVX2 EPYC; the heads then see the same features whatever the
+    #: dtype), not on a GPU; "none" keeps the model's own blocks.
     #: ``server.llm.hf_causal.resolve_feature_quantization``.
     feature_quantization: Literal["auto", "none", "int8"] = "auto"
     #: "eager" attention: on this CPU, bf16 SDPA garbles left-padded rows in batched generation
