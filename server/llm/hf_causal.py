@@ -159,13 +159,15 @@ class HFCausalLM(LLMBackend):
             raise ValueError(f"layers must lie in [-{n + 1}, {n}], got {list(layers)}")
         enc = self._encode(texts, "right")
         with self._lock, torch.inference_mode():
-            if max(resolved) < n and self._decoder_stack() is not None:
+            if max(resolved) < n and (base := self._decoder_stack()) is not None:
                 upto = max(resolved)
-                blocks = self._feature_blocks(upto)
-                if blocks is None or len(texts) == 1:
-                    by_layer = self._states_below_top(enc, upto if blocks is None else blocks)
+                int8 = self._feature_blocks(upto)
+                if int8 is None:
+                    by_layer = self._states_below_top(enc, base.layers[:upto])
+                elif len(texts) == 1:
+                    by_layer = self._states_below_top(enc, int8, as_float=True)
                 else:
-                    by_layer = self._rows_below_top(enc, blocks)
+                    by_layer = self._rows_below_top(enc, int8)
             else:
                 by_layer = self.model(**enc, output_hidden_states=True, use_cache=False).hidden_states
         states = torch.stack([by_layer[layer] for layer in resolved])
@@ -178,9 +180,10 @@ class HFCausalLM(LLMBackend):
             return base
         return None
 
-    def _states_below_top(self, enc: dict[str, torch.Tensor], upto: int | Sequence[torch.nn.Module]
-                          ) -> list[torch.Tensor]:
-        """Hidden states 0..k from running only the first k blocks (``upto``: k, or the k blocks to run).
+    def _states_below_top(self, enc: dict[str, torch.Tensor], blocks: Sequence[torch.nn.Module],
+                          as_float: bool = False) -> list[torch.Tensor]:
+        """Hidden states 0..k from running only ``blocks``, the first k (the model's, or their int8 copies,
+        which run in float32 whatever the model's dtype: ``as_float``).
 
         The router reads layer n−L (6 of 30 here): the top blocks and the vocabulary projection
         would be most of the forward spent on nothing. The loop is the decoder's own forward,
@@ -190,10 +193,9 @@ class HFCausalLM(LLMBackend):
 
         base = self._decoder_stack()
         assert base is not None
-        blocks = base.layers[:upto] if isinstance(upto, int) else upto
         hidden = base.embed_tokens(enc["input_ids"])
-        if not isinstance(upto, int):
-            hidden = hidden.float()  # the int8 copies run in float32 whatever the model's dtype
+        if as_float:
+            hidden = hidden.float()
         position_ids = torch.arange(hidden.shape[1], device=hidden.device).unsqueeze(0)
         mask = create_causal_mask(config=base.config, inputs_embeds=hidden, attention_mask=enc["attention_mask"],
                                   cache=None, position_ids=position_ids)
@@ -213,7 +215,8 @@ class HFCausalLM(LLMBackend):
         """
         lengths = enc["attention_mask"].sum(dim=1).tolist()
         width = enc["input_ids"].shape[1]
-        rows = [self._states_below_top({"input_ids": ids[None, :k], "attention_mask": m[None, :k]}, blocks)
+        rows = [self._states_below_top({"input_ids": ids[None, :k], "attention_mask": m[None, :k]}, blocks,
+                                       as_float=True)
                 for ids, m, k in zip(enc["input_ids"], enc["attention_mask"], lengths, strict=True)]
         return [torch.cat([torch.nn.functional.pad(r[layer], (0, 0, 0, width - r[layer].shape[1])) for r in rows])
                 for layer in range(len(blocks) + 1)]

@@ -41,7 +41,7 @@ def int8_llm(llm: LLMBackend) -> HFCausalLM:
 def test_int8_features_stay_close_to_float_and_do_not_depend_on_the_batch(int8_llm: HFCausalLM) -> None:
     with torch.inference_mode():
         enc = int8_llm._encode(TEXTS, "right")
-        exact = int8_llm._states_below_top(enc, 6)[6]  # the float32 blocks themselves
+        exact = int8_llm._states_below_top(enc, int8_llm.model.model.layers[:6])[6]  # the float32 blocks themselves
     float_pooled = (exact * enc["attention_mask"][..., None]).sum(1) / enc["attention_mask"].sum(1, keepdim=True)
     batched = int8_llm.hidden_states(TEXTS, [6]).pooled("mean")[0]
     assert len(int8_llm._int8_blocks) == 6  # the copies exist, and only the six blocks the layer needs
