@@ -250,7 +250,8 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
         return LLMEGPlanner(llm, graph, checkpoint, features, max_subtasks=cfg.max_subtasks,
                             subtask_tokens=cfg.subtask_tokens, order=cfg.order, beam_width=cfg.beam_width,
                             detect_live_commands=detect, decompose_adapter=cfg.decompose_adapter,
-                            exemplars=exemplars, shots=cfg.decompose_shots_k, bridge=cfg.bridge_gaps)
+                            exemplars=exemplars, shots=cfg.decompose_shots_k, bridge=cfg.bridge_gaps,
+                            mentions=cfg.mentions)
     except CheckpointError as exc:
         raise ModelNotAvailableError(f"{exc}; or set USPILOT_PLANNER__METHOD=prompted") from None
     except ExemplarError as exc:

@@ -120,6 +120,11 @@ class PlannerSettings(BaseModel):
     #: ("Publish report" right after "Execute robotic scanning" gets the segmentation the graph requires).
     #: Val split, fixed examples: exact chain 0.75 -> 0.82.
     bridge_gaps: bool = True
+    #: The APIs a request names by the graph's ``mentions`` ("with Doppler", "save a clip", "then home";
+    #: server/planner/mentions.py): "add" puts back those the decomposition dropped, where the graph
+    #: allows; "match" also drops the optional ones the request does not name; "none" leaves the chain.
+    #: "match" by measurement on the val split (60 requests, exact chain): none 46, add 48, match 51.
+    mentions: Literal["none", "add", "match"] = "match"
 
 
 class AnswerSettings(BaseModel):

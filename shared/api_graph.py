@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import re
+from collections import deque
 from typing import Any
 
 from jsonschema import Draft202012Validator
@@ -39,11 +40,25 @@ class ApiSpec(BaseModel):
     name: str
     description: str
     params: dict[str, Any] = Field(default_factory=_empty_object_schema)
+    #: Regular expressions (case-insensitive) for wordings that ask for this API by name ("with Doppler",
+    #: "park the arm"). The planner keeps an API a request names this way (server/planner/mentions.py);
+    #: they are not part of the vertex features, so adding one needs no retraining.
+    mentions: tuple[str, ...] = ()
 
     @field_validator("name")
     @classmethod
     def _check_name(cls, name: str) -> str:
         return _check_api_name(name)
+
+    @field_validator("mentions")
+    @classmethod
+    def _check_mentions(cls, mentions: tuple[str, ...]) -> tuple[str, ...]:
+        for pattern in mentions:
+            try:
+                re.compile(pattern)
+            except re.error as exc:
+                raise ValueError(f"mention {pattern!r} is not a valid regular expression: {exc}") from None
+        return mentions
 
     @field_validator("params")
     @classmethod
@@ -156,6 +171,26 @@ class ApiGraph(BaseModel):
         """APIs that ``name`` may directly follow."""
         self.spec(name)
         return list(self._pred[name])
+
+    def path_between(self, source: str, target: str) -> list[str] | None:
+        """The APIs strictly between ``source`` and ``target`` on a shortest directed path (``[]`` for an
+        edge), or None when no path joins them: what the graph requires in between."""
+        self.spec(target)
+        previous: dict[str, str | None] = {source: None}
+        queue = deque([source])
+        while queue and target not in previous:
+            node = queue.popleft()
+            for nxt in self.successors(node):
+                if nxt not in previous:
+                    previous[nxt] = node
+                    queue.append(nxt)
+        if target not in previous:
+            return None
+        path, node = [], previous[target]
+        while node is not None and node != source:
+            path.append(node)
+            node = previous[node]
+        return path[::-1]
 
     def adjacency(self) -> dict[str, list[str]]:
         """Every API mapped to its successors, APIs without successors included."""

@@ -8,7 +8,6 @@ not directly joined. Every chain is validated against the graph before it is wri
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -60,23 +59,10 @@ class NoPathError(ValueError):
 
 def _shortest_path(graph: ApiGraph, source: str, target: str) -> list[str]:
     """Nodes strictly between ``source`` and ``target`` on a shortest directed path."""
-    previous: dict[str, str | None] = {source: None}
-    queue = deque([source])
-    while queue:
-        node = queue.popleft()
-        if node == target:
-            break
-        for nxt in graph.successors(node):
-            if nxt not in previous:
-                previous[nxt] = node
-                queue.append(nxt)
-    if target not in previous:
+    path = graph.path_between(source, target)
+    if path is None:
         raise NoPathError(source, target, graph.graph_id)
-    path, node = [], previous[target]
-    while node is not None and node != source:
-        path.append(node)
-        node = previous[node]
-    return path[::-1]
+    return path
 
 
 def chain_apis(graph: ApiGraph, wanted: Iterable[str]) -> list[str]:

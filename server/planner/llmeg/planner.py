@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from itertools import pairwise
 from typing import Literal
 
 import torch
@@ -32,6 +33,7 @@ from server.planner.llmeg.order import (
     generate_subgraph,
 )
 from server.planner.llmeg.selector import GraphSelector, Selection, step_inputs
+from server.planner.mentions import MentionFinder, drop_unnamed, graph_order, merge_into_chain
 from server.planner.output import PlannerOutput, live_control_output
 from server.planner.selection import make_chooser, spoken
 from server.planner.subtasks import decompose
@@ -40,6 +42,7 @@ from shared.plan import Plan, chain_edges
 
 METHOD = "llmeg"
 OrderMode = Literal["llm", "aligned", "dfs", "joint"]
+MentionMode = Literal["none", "add", "match"]
 Outcome = Literal["failed", "interrupted"]
 #: Candidates per subtask the joint decoder considers.
 JOINT_TOP_K = 5
@@ -101,7 +104,8 @@ class LLMEGPlanner:
     def __init__(self, llm: LLMBackend, graph: ApiGraph, checkpoint: PlannerCheckpoint, features: CachedFeatures, *,
                  max_subtasks: int, subtask_tokens: int, order: OrderMode = "llm", beam_width: int = 3,
                  detect_live_commands: bool = True, decompose_adapter: str = "base",
-                 exemplars: ExemplarIndex | None = None, shots: int = 3, bridge: bool = False) -> None:
+                 exemplars: ExemplarIndex | None = None, shots: int = 3, bridge: bool = False,
+                 mentions: MentionMode = "none") -> None:
         checkpoint.check_graph(graph)
         self.llm = llm
         self.graph = graph
@@ -120,6 +124,11 @@ class LLMEGPlanner:
         self.shots = shots
         #: Insert the one API the graph requires between two selected ones (settings: planner.bridge_gaps).
         self.bridge = bridge
+        #: "add": add the APIs the request names ("with Doppler") that the chain lacks; "match": also drop
+        #: the optional ones it does not name (settings: planner.mentions; server/planner/mentions.py).
+        self.mention_mode = mentions
+        self.mentions = MentionFinder(graph) if mentions != "none" else None
+        self._rank = graph_order(graph) if self.mentions else {}
         self.method = f"{METHOD}:{order}" + ("" if self.decompose_adapter == "base" else f"+adapter:{self.decompose_adapter}")
 
     # -- the stages ------------------------------------------------------------------------------
@@ -137,6 +146,34 @@ class LLMEGPlanner:
         return [ApiCall(api=api, args=fill_args(self.chooser, self.graph, request,
                                                  self.subtask_for(selection, subtasks, api), api, carried))
                 for api in nodes]
+
+    def with_mentions(self, request: str, steps: list[ApiCall]) -> list[ApiCall]:
+        """``steps`` plus the APIs the request names and the chain lacks, where the graph puts them (and,
+        in "match" mode, without the optional ones it does not name).
+
+        An API whose ``organ`` choices exclude the plan's organ (vessel tracking on a kidney) is not
+        added; an added API's arguments come from the clause that named it, with the plan's organ.
+        """
+        if self.mentions is None or not steps:
+            return steps
+        chain = [s.api for s in steps]
+        if any(self._rank[a] >= self._rank[b] for a, b in pairwise(chain)):
+            return steps  # not one chain along the graph: nowhere well defined to add to
+        carried = {k: v for s in steps for k, v in s.args.items() if k == "organ"}
+        clauses: dict[str, str] = {}
+        for mention in self.mentions.find(request):
+            organs = self.graph.spec(mention.api).params.get("properties", {}).get("organ", {}).get("enum")
+            if organs is None or carried.get("organ") in organs:
+                clauses[mention.api] = mention.clause
+        merged = merge_into_chain(self.graph, chain, clauses, self._rank)
+        if self.mention_mode == "match":
+            merged = drop_unnamed(self.graph, merged, clauses)
+        if merged == chain:
+            return steps
+        have = {s.api: s for s in steps}
+        return [have.get(api) or ApiCall(api=api, args=fill_args(self.chooser, self.graph, request,
+                                                                 clauses.get(api, request), api, dict(carried)))
+                for api in merged]
 
     # -- planning --------------------------------------------------------------------------------
     def plan(self, request: str, adapter: str | None = None, *, check_live: bool = True) -> PlannerOutput:
@@ -156,7 +193,7 @@ class LLMEGPlanner:
         t4 = time.perf_counter()
         ordered = self.order(request, subtasks, selection)
         t5 = time.perf_counter()
-        steps = self.calls(request, subtasks, selection, ordered.nodes)
+        steps = self.with_mentions(request, self.calls(request, subtasks, selection, ordered.nodes))
         t6 = time.perf_counter()
         plan = Plan(request=request, graph_id=self.graph.graph_id, subtasks=list(subtasks), steps=steps,
                     edges=chain_edges(len(steps)), planner=self.method)
