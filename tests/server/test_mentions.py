@@ -44,6 +44,7 @@ def test_a_named_extra_is_found(finder: MentionFinder, text: str, named: list[st
     "The patient can't hold her breath; scan the liver.",
     "I have put on weight at home and feel tired, please check my thyroid.",  # "home", "weight gain": symptoms
     "My belly feels full and I've had some weight gain, check my liver.",
+    "The pain goes through to my spine and it's worse lying flat.",  # a symptom, not a positioning
     "Please check the patient's thyroid and send the report to endocrinology.",
 ])
 def test_negated_or_incidental_words_name_nothing(finder: MentionFinder, text: str) -> None:
