@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import threading
-import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer, StoppingCriteria, 
 
 from server.llm.adapters.module import AdapterBank, AdapterCheckpoint, KnowledgeAdapter
 from server.llm.base import HiddenStates, LLMBackend, cut_at_stop
+from server.llm.int8_blocks import RowLengths, int8_copy, zero_padding
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -44,6 +44,7 @@ class HFCausalLM(LLMBackend):
         #: ``resolve_feature_quantization``); the copies are made on first use, kept in ``_int8_blocks``.
         self.feature_int8 = resolve_feature_quantization(feature_quantization, self.dtype, self.device)
         self._int8_blocks: list[torch.nn.Module] = []
+        self._int8_rows = RowLengths()
         self.max_new_tokens = max_new_tokens
         self.max_input_tokens = max_input_tokens
         self.prompt_lookup_tokens = prompt_lookup_tokens
@@ -88,7 +89,7 @@ class HFCausalLM(LLMBackend):
         twin._lock = threading.Lock()
         twin._prefix_cache = OrderedDict()
         twin._contexts_cache = OrderedDict()
-        twin._int8_blocks = []
+        twin._int8_blocks, twin._int8_rows = [], RowLengths()
         twin.adapter_bank = None
         return twin
 
@@ -164,10 +165,14 @@ class HFCausalLM(LLMBackend):
                 int8 = self._feature_blocks(upto)
                 if int8 is None:
                     by_layer = self._states_below_top(enc, base.layers[:upto])
-                elif len(texts) == 1:
-                    by_layer = self._states_below_top(enc, int8, as_float=True)
                 else:
-                    by_layer = self._rows_below_top(enc, int8)
+                    # The int8 linears take each row alone (int8_blocks); zeros where a row is padding.
+                    self._int8_rows.lengths = enc["attention_mask"].sum(dim=1).tolist()
+                    try:
+                        by_layer = zero_padding(self._states_below_top(enc, int8, as_float=True),
+                                                enc["attention_mask"])
+                    finally:
+                        self._int8_rows.lengths = None
             else:
                 by_layer = self.model(**enc, output_hidden_states=True, use_cache=False).hidden_states
         states = torch.stack([by_layer[layer] for layer in resolved])
@@ -207,20 +212,6 @@ class HFCausalLM(LLMBackend):
             states.append(hidden)
         return states
 
-    def _rows_below_top(self, enc: dict[str, torch.Tensor], blocks: Sequence[torch.nn.Module]) -> list[torch.Tensor]:
-        """``_states_below_top`` one row at a time, unpadded, re-padded on the right with zeros.
-
-        Why: dynamic int8 quantises each input tensor with one scale, so in a batch a row's features
-        would depend on its neighbours and their padding; alone, they depend on its text only.
-        """
-        lengths = enc["attention_mask"].sum(dim=1).tolist()
-        width = enc["input_ids"].shape[1]
-        rows = [self._states_below_top({"input_ids": ids[None, :k], "attention_mask": m[None, :k]}, blocks,
-                                       as_float=True)
-                for ids, m, k in zip(enc["input_ids"], enc["attention_mask"], lengths, strict=True)]
-        return [torch.cat([torch.nn.functional.pad(r[layer], (0, 0, 0, width - r[layer].shape[1])) for r in rows])
-                for layer in range(len(blocks) + 1)]
-
     def prepare_features(self, layer: int) -> None:
         """Make the int8 copies for ``layer`` now (at start-up), not inside the first request that reads it."""
         with self._lock:
@@ -230,21 +221,14 @@ class HFCausalLM(LLMBackend):
         """The int8 copies of the first ``upto`` blocks (made once, on first use), or None for the model's own.
 
         None unless ``feature_int8``, and for blocks at or above the first adapted layer: a copy would
-        not carry the adapters' hooks. Called under ``self._lock``. torch marks its quantised-tensor API
-        deprecated (pytorch#184982) and warns on each copy; torch is pinned (2.13.0) and a test holds the
-        path working, so the warning is silenced here rather than repeated in every log.
+        not carry the adapters' hooks. Called under ``self._lock``.
         """
         base = self._decoder_stack()
         first_adapted = self.adapter_bank.first_layer if self.adapter_bank is not None else self.num_layers
         if not self.feature_int8 or base is None or upto > first_adapted:
             return None
-        from torch.ao.quantization import quantize_dynamic
-
         for block in base.layers[len(self._int8_blocks):upto]:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", (UserWarning, DeprecationWarning))
-                self._int8_blocks.append(quantize_dynamic(copy.deepcopy(block).float(), {torch.nn.Linear},
-                                                          dtype=torch.qint8))
+            self._int8_blocks.append(int8_copy(block, self._int8_rows))
         return self._int8_blocks[:upto]
 
     # -- generation --------------------------------------------------------------------------------
