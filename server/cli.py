@@ -230,6 +230,8 @@ def bench_understanding(
     sections: Annotated[str, typer.Option(help="Comma-separated: router, success, qa.")] = "router,success,qa",
     limit: Annotated[int | None, typer.Option(min=1, help="Quick run: N per router class, per success group, "
                                                           "N QA questions.")] = None,
+    skip: Annotated[int, typer.Option(min=0, help="Success table: pass over the first N requests of each group "
+                                                  "(with --limit, a slice the default run does not read).")] = 0,
     data: Annotated[Path, typer.Option(help="Question Set built by `uspilot data build` (router section).")] = Path(
         "data/build/question_set.jsonl"),
     records: Annotated[Path | None, typer.Option(help="Write each success-table request here as it finishes.")
@@ -257,7 +259,7 @@ def bench_understanding(
     services = _services()
     progress = None if as_json else (lambda m: typer.echo(m, err=True))
     try:
-        report = run_understanding(services, sections=chosen, limit=limit, question_set=data, records=records,
+        report = run_understanding(services, sections=chosen, limit=limit, skip=skip, question_set=data, records=records,
                                    decompose_adapter=decompose_adapter, progress=progress)
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))

@@ -129,12 +129,13 @@ def qa_baselines(services, progress: Progress = None) -> dict[str, Any]:  # type
 
 
 def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: int | None = None,  # type: ignore[no-untyped-def]
-                      question_set: Path = QUESTION_SET, records: Path | None = None,
+                      skip: int = 0, question_set: Path = QUESTION_SET, records: Path | None = None,
                       decompose_adapter: str | None = None, progress: Progress = None) -> dict[str, Any]:
     """The report: the model, the run's settings and one entry per requested section.
 
     ``decompose_adapter`` runs the success table's decomposition with that knowledge adapter (the
-    paper's "robot adapter subtasks") instead of the configured one."""
+    paper's "robot adapter subtasks") instead of the configured one. ``skip``: the success table passes
+    over the first ``skip`` requests of each group (a slice held out from the default run)."""
     unknown = [s for s in sections if s not in SECTIONS]
     if unknown:
         raise ValueError(f"unknown sections: {', '.join(unknown)} (choose from {', '.join(SECTIONS)})")
@@ -147,8 +148,9 @@ def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: in
                               "decompose_adapter": getattr(services.planner, "decompose_adapter", "base"),
                               "decompose_shots": "retrieved" if getattr(services.planner, "exemplars", None) else "fixed",
                               "bridge_gaps": bool(getattr(services.planner, "bridge", False)),
+                              "mentions": getattr(services.planner, "mention_mode", "none"),
                               "dtype": compute_dtype(services.llm), "features": feature_precision(services.llm),
-                              "limit": limit, "sections": list(sections)}
+                              "limit": limit, "skip": skip, "sections": list(sections)}
     t0 = time.perf_counter()
     if "router" in sections:
         from server.train.router import load_question_set
@@ -156,7 +158,7 @@ def run_understanding(services, *, sections: Sequence[str] = SECTIONS, limit: in
         report["router"] = run_router_section(services, load_question_set(question_set),
                                               per_class=limit or ROUTER_PER_CLASS, progress=progress)
     if "success" in sections:
-        report["success"] = run_success(lambda t: services.plan(t).to_json(), load_rows(), limit=limit,
+        report["success"] = run_success(lambda t: services.plan(t).to_json(), load_rows(), limit=limit, skip=skip,
                                         records_path=records, progress=progress)
     if "qa" in sections:
         extra = qa_baselines(services, progress)

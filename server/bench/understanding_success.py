@@ -41,9 +41,11 @@ def load_rows(path: Path = INSTRUCTION_SET, split: str = EVAL_SPLIT) -> list[dic
     return [r for r in rows if r.get("split") == split]
 
 
-def select(rows: Sequence[dict[str, Any]], limit: int | None) -> dict[str, list[dict[str, Any]]]:
+def select(rows: Sequence[dict[str, Any]], limit: int | None, skip: int = 0) -> dict[str, list[dict[str, Any]]]:
     """Rows by group; with ``limit``, the first ``limit`` of each group taken round-robin over its organs,
-    so a short run still covers every organ (the file's order is fixed, so the choice is reproducible)."""
+    so a short run still covers every organ (the file's order is fixed, so the choice is reproducible).
+    ``skip``: the first ``skip`` of that round-robin order are passed over (``skip=40, limit=40`` is the
+    next 40 of each group after the default run's)."""
     by_group: dict[str, dict[str, list[dict[str, Any]]]] = {g: {} for g in GROUPS}
     for row in rows:
         group = success_group(row)
@@ -52,11 +54,12 @@ def select(rows: Sequence[dict[str, Any]], limit: int | None) -> dict[str, list[
     for group, organs in by_group.items():
         queues = [list(reversed(organs[o])) for o in sorted(organs)]
         picked: list[dict[str, Any]] = []
-        while any(queues) and (limit is None or len(picked) < limit):
+        want = None if limit is None else skip + limit
+        while any(queues) and (want is None or len(picked) < want):
             for q in queues:
-                if q and (limit is None or len(picked) < limit):
+                if q and (want is None or len(picked) < want):
                     picked.append(q.pop())
-        out[group] = picked
+        out[group] = picked[skip:]
     return out
 
 
@@ -105,13 +108,13 @@ def _rate(recs: Sequence[dict[str, Any]], key: str) -> float:
 
 
 def run_success(plan: Callable[[str], dict[str, Any]], rows: Sequence[dict[str, Any]], *, limit: int | None = None,
-                records_path: Path | None = None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+                skip: int = 0, records_path: Path | None = None, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Plan every selected request with ``plan`` (``lambda t: services.plan(t).to_json()``) and score it.
 
     ``records_path`` gets one JSON line per request as it finishes, so a long run can be followed (and a
     cut-short run still leaves its records). Groups are interleaved so a partial run covers all of them.
     """
-    chosen = select(rows, limit)
+    chosen = select(rows, limit, skip)
     order = [g for g in GROUPS if chosen.get(g)]
     queue = [chosen[g][i] for i in range(max((len(chosen[g]) for g in order), default=0)) for g in order
              if i < len(chosen[g])]
@@ -133,6 +136,7 @@ def run_success(plan: Callable[[str], dict[str, Any]], rows: Sequence[dict[str, 
         if sink:
             sink.close()
     report = summarise(records)
-    report.update({"limit_per_group": limit, "split": EVAL_SPLIT, "seconds": round(time.perf_counter() - t_start, 1),
+    report.update({"limit_per_group": limit, "skip_per_group": skip, "split": EVAL_SPLIT,
+                   "seconds": round(time.perf_counter() - t_start, 1),
                    "records": records})
     return report

@@ -81,6 +81,11 @@ def test_success_groups_follow_the_instruction_set_marks() -> None:
     assert {r["organ"] for r in chosen["seen/direct"]} == {"carotid_artery", "thyroid", "liver", "kidney", "spleen",
                                                            "femoral_artery", "gallbladder"}
     assert all(by_id[r["id"]]["split"] == "test" for g in chosen.values() for r in g)
+    # --skip 7 --limit 7: the next seven of each group, none of which the default run read.
+    later, both = select(rows, limit=7, skip=7), select(rows, limit=14)
+    for group, picked in chosen.items():
+        assert [r["id"] for r in picked + later[group]] == [r["id"] for r in both[group]]
+        assert not {r["id"] for r in picked} & {r["id"] for r in later[group]}
     want = [{"api": c["api"], "args": c["args"]} for c in liver["api"]]
     rec = judge(liver, {"intent": "robot", "valid": True, "steps": want})
     assert rec["exact"] and rec["exact_args"]
