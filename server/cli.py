@@ -409,6 +409,7 @@ def train_live_cmd(
                                                        help="Live precision on val the threshold keeps.")] = 0.98,
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
     sentence: Annotated[bool, typer.Option(help="Add the all-MiniLM-L6-v2 sentence vector to the features.")] = True,
+    extra: Annotated[bool, typer.Option(help="Also train on data/instructions/live_train_extra.jsonl.")] = True,
 ) -> None:
     """Train the live-command head on the router's features; writes the checkpoint and a metrics JSON beside it."""
     from server.llm import get_backend
@@ -422,8 +423,8 @@ def train_live_cmd(
     if not router_path.is_file():
         _fail(f"router checkpoint {router_path} is missing: the head reads the router's layer")
     try:
-        rows, probes = load_live_rows(), load_probes()
-    except FileNotFoundError as exc:
+        rows, probes = load_live_rows(extra=extra), load_probes()
+    except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
     ckpt = train_live(get_backend(settings.llm), rows, layer=RouterCheckpoint.load(router_path).layer, probes=probes,
                       seed=seed, epochs=epochs, threshold_precision=threshold_precision, out=out or LIVE_SHIPPED,

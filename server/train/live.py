@@ -8,6 +8,10 @@ Data (all shipped in the project):
 - data/questions/ultrasound_qa.jsonl and hard_negatives.jsonl ("Does a kidney stone hurt?"): class
   ``none``, split 70/10/20 into train/val/test by a SHA-1 hash of the text (deterministic, and the same
   question always lands in the same split).
+- data/instructions/live_train_extra.jsonl: hand-written live commands for training only (pauses with a
+  reason, resuming after a false alarm, terse force steps: the kinds the head missed on val and test).
+  One whose all-MiniLM-L6-v2 cosine to any val or test row reaches ``EXTRA_MAX_COSINE`` is left out,
+  so none is a paraphrase of what the head is judged on. ``uspilot train live --no-extra`` skips them.
 - data/probes/live_commands.jsonl: evaluation only. Its labels call "stop" ``interrupt`` where the
   Instruction Set may say ``emergency_stop``, so besides the exact API it is scored by direction:
   stop-direction (interrupt, emergency_stop, decrease_force) versus motion-direction (continue,
@@ -60,6 +64,9 @@ from server.router.hidden_state import FEATURE_BATCH, MAX_CHARS, RouterMLP, rout
 
 REPO_DATA = Path(__file__).resolve().parents[2] / "data"
 THRESHOLD_FLOOR = 0.5
+#: The extra training phrases' file, and the cosine to a val/test row at which one is left out.
+EXTRA_FILE = Path("instructions") / "live_train_extra.jsonl"
+EXTRA_MAX_COSINE = 0.85
 #: Phrases every training run reports (predicted class and confidence): the measured failures and controls.
 PHRASES = ("that hurts", "ouch, that hurts", "pause for a moment", "stop", "carry on", "press harder",
            "too much pressure", "Does a kidney stone hurt?", "Scan my liver please")
@@ -82,8 +89,27 @@ def instruction_label(apis: Sequence[dict]) -> str:
     return names[0] if len(names) == 1 and names[0] in LIVE_CLASSES[1:] else NONE
 
 
-def load_live_rows(data: Path = REPO_DATA) -> list[dict]:
-    """``{text, label, split, source}`` rows; source is ``instruction`` or ``question``."""
+def load_extra_rows(data: Path, held_out: Sequence[str]) -> tuple[list[dict], list[str]]:
+    """The extra training phrases as train rows (source ``extra``), and those left out for lying within
+    ``EXTRA_MAX_COSINE`` of a ``held_out`` text. A missing file gives none."""
+    path = data / EXTRA_FILE
+    if not path.is_file():
+        return [], []
+    extra = _read_jsonl(path)
+    bad = [e for e in extra if e.get("api") not in LIVE_CLASSES[1:] or not str(e.get("text", "")).strip()]
+    if bad:
+        raise ValueError(f"{path}: each line needs a text and an api among {', '.join(LIVE_CLASSES[1:])}: {bad[0]}")
+    encoder = get_sentence_encoder()
+    near = (encoder.encode([e["text"] for e in extra]) @ encoder.encode(list(held_out)).T).max(dim=1).values
+    kept = [{"text": e["text"], "label": e["api"], "split": "train", "source": "extra"}
+            for e, c in zip(extra, near.tolist(), strict=True) if c < EXTRA_MAX_COSINE]
+    dropped = [e["text"] for e, c in zip(extra, near.tolist(), strict=True) if c >= EXTRA_MAX_COSINE]
+    return kept, dropped
+
+
+def load_live_rows(data: Path = REPO_DATA, extra: bool = True) -> list[dict]:
+    """``{text, label, split, source}`` rows; source is ``instruction``, ``question`` or ``extra``
+    (train only; see :func:`load_extra_rows`)."""
     rows = [{"text": r["instruction"], "label": instruction_label(r["api"]), "split": r["split"],
              "source": "instruction"} for r in _read_jsonl(data / "instructions" / "instruction_set.jsonl")]
     seen = {r["text"] for r in rows}
@@ -94,6 +120,9 @@ def load_live_rows(data: Path = REPO_DATA) -> list[dict]:
                 continue
             seen.add(text)
             rows.append({"text": text, "label": NONE, "split": hash_split(text), "source": "question"})
+    if extra:
+        held_out = [r["text"] for r in rows if r["split"] != "train"]
+        rows += [r for r in load_extra_rows(data, held_out)[0] if r["text"] not in seen]
     return rows
 
 
@@ -269,6 +298,7 @@ def train_live(llm: LLMBackend, rows: list[dict], *, layer: int, probes: list[di
                           f"stop-direction for a stop-direction request), floor {THRESHOLD_FLOOR}",
         "n": {s: len(by_split[s]) for s in by_split},
         "classes": {s: dict(Counter(r["label"] for r in by_split[s])) for s in by_split},
+        "extra_train_rows": sum(r["source"] == "extra" for r in by_split["train"]),
         "val": evaluate(probs["val"], gold["val"], threshold, [r["source"] for r in by_split["val"]]),
         "feature_seconds": round(feature_s, 1), "train_seconds": round(train_s, 1),
     }

@@ -135,6 +135,34 @@ def test_training_runs_end_to_end(services: Services, tmp_path: Path) -> None:
     assert LiveCommandHead(services.llm, plain).encoder is None
 
 
+def test_the_extra_phrases_train_only_and_none_paraphrases_a_judged_row(tmp_path: Path) -> None:
+    """The hand-written extra live commands join the train split only, and one too close to a val or
+    test request (all-MiniLM-L6-v2 cosine ≥ EXTRA_MAX_COSINE) is left out; a malformed line is an error."""
+    from server.llm.sentence_encoder import get_sentence_encoder
+    from server.train.live import EXTRA_FILE, EXTRA_MAX_COSINE, REPO_DATA, load_extra_rows, load_live_rows
+
+    rows = load_live_rows()
+    extra = [r for r in rows if r["source"] == "extra"]
+    assert len(extra) >= 100 and {r["split"] for r in extra} == {"train"}
+    assert {r["label"] for r in extra} == set(LIVE_CLASSES[1:])
+    judged = [r["text"] for r in rows if r["split"] != "train"]
+    encoder = get_sentence_encoder()
+    nearest = (encoder.encode([r["text"] for r in extra]) @ encoder.encode(judged).T).max(dim=1).values
+    assert float(nearest.max()) < EXTRA_MAX_COSINE
+    # The rule does bite: a judged row itself, offered as an extra phrase, is left out.
+    folder = tmp_path / "data"
+    (folder / EXTRA_FILE).parent.mkdir(parents=True)
+    (folder / EXTRA_FILE).write_text(json.dumps({"text": judged[0], "api": "interrupt"}) + "\n"
+                                     + json.dumps({"text": "Hold the arm still while I take my jumper off.",
+                                                   "api": "interrupt"}) + "\n")
+    kept, dropped = load_extra_rows(folder, judged)
+    assert dropped == [judged[0]] and [r["text"] for r in kept] == ["Hold the arm still while I take my jumper off."]
+    (folder / EXTRA_FILE).write_text(json.dumps({"text": "press", "api": "press_harder"}) + "\n")
+    with pytest.raises(ValueError, match="api among"):
+        load_extra_rows(folder, judged)
+    assert len(load_live_rows(REPO_DATA, extra=False)) == len(rows) - len(extra)
+
+
 def test_a_head_refuses_an_encoder_of_another_size(services: Services, head: LiveCommandHead) -> None:
     ckpt = dataclasses.replace(head.checkpoint, sentence_dim=head.checkpoint.sentence_dim + 1)
     with pytest.raises(ValueError, match="sentence vector"):
