@@ -409,7 +409,8 @@ def train_live_cmd(
                                                        help="Live precision on val the threshold keeps.")] = 0.98,
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
     sentence: Annotated[bool, typer.Option(help="Add the all-MiniLM-L6-v2 sentence vector to the features.")] = True,
-    extra: Annotated[bool, typer.Option(help="Also train on data/instructions/live_train_extra.jsonl.")] = True,
+    extra: Annotated[bool, typer.Option(help="Also train on data/instructions/live_train_extra.jsonl (off: with "
+                                             "it, one stop request fired a motion API on test).")] = False,
 ) -> None:
     """Train the live-command head on the router's features; writes the checkpoint and a metrics JSON beside it."""
     from server.llm import get_backend

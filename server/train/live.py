@@ -11,7 +11,9 @@ Data (all shipped in the project):
 - data/instructions/live_train_extra.jsonl: hand-written live commands for training only (pauses with a
   reason, resuming after a false alarm, terse force steps: the kinds the head missed on val and test).
   One whose all-MiniLM-L6-v2 cosine to any val or test row reaches ``EXTRA_MAX_COSINE`` is left out,
-  so none is a paraphrase of what the head is judged on. ``uspilot train live --no-extra`` skips them.
+  so none is a paraphrase of what the head is judged on. Opt-in (``uspilot train live --extra``): with
+  them (seed 0) test live exact rose from 69 to 77 of 86, but one stop request fired a motion API
+  ("Doctor, a bit lighter." → increase_force at ≥ 0.996), so the shipped head is trained without them.
 - data/probes/live_commands.jsonl: evaluation only. Its labels call "stop" ``interrupt`` where the
   Instruction Set may say ``emergency_stop``, so besides the exact API it is scored by direction:
   stop-direction (interrupt, emergency_stop, decrease_force) versus motion-direction (continue,
@@ -107,7 +109,7 @@ def load_extra_rows(data: Path, held_out: Sequence[str]) -> tuple[list[dict], li
     return kept, dropped
 
 
-def load_live_rows(data: Path = REPO_DATA, extra: bool = True) -> list[dict]:
+def load_live_rows(data: Path = REPO_DATA, extra: bool = False) -> list[dict]:
     """``{text, label, split, source}`` rows; source is ``instruction``, ``question`` or ``extra``
     (train only; see :func:`load_extra_rows`)."""
     rows = [{"text": r["instruction"], "label": instruction_label(r["api"]), "split": r["split"],

@@ -141,7 +141,7 @@ def test_the_extra_phrases_train_only_and_none_paraphrases_a_judged_row(tmp_path
     from server.llm.sentence_encoder import get_sentence_encoder
     from server.train.live import EXTRA_FILE, EXTRA_MAX_COSINE, REPO_DATA, load_extra_rows, load_live_rows
 
-    rows = load_live_rows()
+    rows = load_live_rows(extra=True)
     extra = [r for r in rows if r["source"] == "extra"]
     assert len(extra) >= 100 and {r["split"] for r in extra} == {"train"}
     assert {r["label"] for r in extra} == set(LIVE_CLASSES[1:])
@@ -160,7 +160,7 @@ def test_the_extra_phrases_train_only_and_none_paraphrases_a_judged_row(tmp_path
     (folder / EXTRA_FILE).write_text(json.dumps({"text": "press", "api": "press_harder"}) + "\n")
     with pytest.raises(ValueError, match="api among"):
         load_extra_rows(folder, judged)
-    assert len(load_live_rows(REPO_DATA, extra=False)) == len(rows) - len(extra)
+    assert len(load_live_rows(REPO_DATA)) == len(rows) - len(extra)  # opt-in: the shipped head has none
 
 
 def test_a_head_refuses_an_encoder_of_another_size(services: Services, head: LiveCommandHead) -> None:
