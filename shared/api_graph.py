@@ -172,6 +172,11 @@ class ApiGraph(BaseModel):
         self.spec(name)
         return list(self._pred[name])
 
+    def enum(self, name: str, param: str) -> list[Any] | None:
+        """The allowed values of ``name``'s parameter ``param``, or None when it has no enum (or no such
+        parameter)."""
+        return self.spec(name).params.get("properties", {}).get(param, {}).get("enum")
+
     def path_between(self, source: str, target: str) -> list[str] | None:
         """The APIs strictly between ``source`` and ``target`` on a shortest directed path (``[]`` for an
         edge), or None when no path joins them: what the graph requires in between."""

@@ -116,9 +116,9 @@ def build_chain(graph: ApiGraph, spec: ChainSpec) -> list[ApiCall]:
     if spec.organ not in ORGANS:
         raise ValueError(f"unknown organ {spec.organ!r}")
     wanted = set(spec.only or BASE) | {EXTRA_API[e] for e in spec.extras}
-    if "doppler_scan" in wanted and spec.organ not in _enum(graph, "doppler_scan", "organ"):
+    if "doppler_scan" in wanted and spec.organ not in (graph.enum("doppler_scan", "organ") or []):
         wanted.discard("doppler_scan")
-    if "track_vessel" in wanted and spec.organ not in _enum(graph, "track_vessel", "organ"):
+    if "track_vessel" in wanted and spec.organ not in (graph.enum("track_vessel", "organ") or []):
         wanted.discard("track_vessel")
     while True:
         try:
@@ -137,10 +137,6 @@ def build_chain(graph: ApiGraph, spec: ChainSpec) -> list[ApiCall]:
             wanted.discard(optional)
             chain = chain_apis(graph, wanted)
     return [ApiCall(api=a, args=_args(graph, a, spec)) for a in chain]
-
-
-def _enum(graph: ApiGraph, api: str, param: str) -> Sequence[str]:
-    return graph.spec(api).params.get("properties", {}).get(param, {}).get("enum", [])
 
 
 _SENTENCES = {

@@ -74,8 +74,9 @@ def graph_order(graph: ApiGraph) -> dict[str, int]:
 
     Raises ValueError for a cyclic graph, where "where an API goes" has no single answer.
     """
-    indegree = {name: len(graph.predecessors(name)) for name in graph.names()}
-    ready = [n for n in graph.names() if indegree[n] == 0]
+    position = {name: i for i, name in enumerate(graph.names())}
+    indegree = {name: len(graph.predecessors(name)) for name in position}
+    ready = [n for n in position if indegree[n] == 0]
     rank: dict[str, int] = {}
     while ready:
         node = ready.pop(0)
@@ -84,7 +85,7 @@ def graph_order(graph: ApiGraph) -> dict[str, int]:
             indegree[nxt] -= 1
             if indegree[nxt] == 0:
                 ready.append(nxt)
-        ready.sort(key=graph.names().index)
+        ready.sort(key=position.__getitem__)
     if len(rank) != len(indegree):
         raise ValueError(f"graph {graph.graph_id!r} has a cycle: mentions cannot be placed")
     return rank

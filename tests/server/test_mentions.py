@@ -139,3 +139,21 @@ def test_the_planner_keeps_what_the_request_names_and_drops_what_it_refuses(serv
     apis = [s.api for s in refused.steps]
     assert "execute_robot" in apis and "save_images" not in apis and "return_home" not in apis
     assert planner.method == services.planner.method  # the mode is not a different planner
+
+
+@pytest.mark.model
+def test_a_graph_without_mentions_leaves_every_plan_as_it_is(services) -> None:
+    """`match` is the default for any configured graph: one that names no mentions has nothing to add
+    or drop, and the step must not fail on it."""
+    from server.planner.llmeg.checkpoint import PlannerCheckpoint
+    from server.planner.llmeg.planner import LLMEGPlanner
+    from server.train.planner import SHIPPED
+    from shared.api_graph import ApiCall
+
+    bare = ApiGraph.model_validate({**services.graph.model_dump(),
+                                    "apis": [{**a.model_dump(), "mentions": ()} for a in services.graph.apis]})
+    planner = LLMEGPlanner(services.llm, bare, PlannerCheckpoint.load(SHIPPED), services.planner.selector.features,
+                           max_subtasks=4, subtask_tokens=16, mentions="match")
+    steps = [ApiCall(api=a, args={}) for a in ["locate_patient", *BASE]]
+    assert planner.mentions is None
+    assert planner.with_mentions("Scan the carotid with Doppler, then home.", steps) == steps

@@ -127,7 +127,8 @@ class LLMEGPlanner:
         #: "add": add the APIs the request names ("with Doppler") that the chain lacks; "match": also drop
         #: the optional ones it does not name (settings: planner.mentions; server/planner/mentions.py).
         self.mention_mode = mentions
-        self.mentions = MentionFinder(graph) if mentions != "none" else None
+        finder = MentionFinder(graph) if mentions != "none" else None
+        self.mentions = finder if finder else None  # a graph that names no mentions has nothing to keep
         self._rank = graph_order(graph) if self.mentions else {}
         self.method = f"{METHOD}:{order}" + ("" if self.decompose_adapter == "base" else f"+adapter:{self.decompose_adapter}")
 
@@ -162,7 +163,7 @@ class LLMEGPlanner:
         carried = {k: v for s in steps for k, v in s.args.items() if k == "organ"}
         clauses: dict[str, str] = {}
         for mention in self.mentions.find(request):
-            organs = self.graph.spec(mention.api).params.get("properties", {}).get("organ", {}).get("enum")
+            organs = self.graph.enum(mention.api, "organ")
             if organs is None or carried.get("organ") in organs:
                 clauses[mention.api] = mention.clause
         merged = merge_into_chain(self.graph, chain, clauses, self._rank)
