@@ -139,14 +139,15 @@ def plan(text: TextArg = None, file: FileOpt = None) -> None:
 
 @app.command()
 def answer(text: TextArg = None, file: FileOpt = None,
-           adapter: Annotated[str | None, typer.Option(help='"base", "qa" (default: settings answer.adapter).')] = None
+           adapter: Annotated[str | None, typer.Option(help='Generate with "base" or "qa" (default: the grounded answer, '
+                                                             'settings answer.method).')] = None
            ) -> None:
-    """Answer questions with the QA model."""
+    """Answer questions: an extract of the shipped sources with its citation, a referral, or emergency advice."""
     from server.llm.base import AdapterNotFoundError
 
     def handle(s: Services, t: str) -> dict:
         try:
-            return s.qa.answer(t, adapter).model_dump(mode="json")
+            return s.answer(t, adapter).model_dump(mode="json")
         except AdapterNotFoundError as exc:
             _fail(exc.args[0])
             raise
@@ -274,6 +275,59 @@ def bench_understanding(
     _emit(report)
 
 
+@bench_app.command("answers")
+def bench_answers(
+    methods: Annotated[str, typer.Option(help="Comma-separated: grounded, base (the base model), qa (the QA "
+                                              "adapter).")] = "grounded,base,qa",
+    sets: Annotated[str, typer.Option(help="Comma-separated QA sets: test (clean), dev.")] = "test,dev",
+    generated_sets: Annotated[str, typer.Option(help="The sets the generating methods (base, qa) answer: they "
+                                                     "take seconds a question.")] = "test",
+    out: Annotated[Path | None, typer.Option(help="Write the whole report (with every answer) here.")] = None,
+    markdown_out: Annotated[Path | None, typer.Option("--markdown", help="Write the tables here.")] = None,
+) -> None:
+    """Grounded vs generated answers on the hand-written QA sets, and the emergency check's dev/test figures."""
+    import torch
+
+    from server.bench.answers import (
+        EMERGENCY_SETS,
+        QA_SETS,
+        answer_all,
+        emergency_report,
+        markdown,
+        read_rows,
+        score_method,
+    )
+    from server.settings import get_settings
+
+    wanted, set_names = methods.split(","), sets.split(",")
+    unknown = set(wanted) - {"grounded", "base", "qa"} or set(set_names) - set(QA_SETS)
+    if unknown:
+        _fail(f"unknown method or set {sorted(unknown)}")
+    services = _services()
+    passages = {p.id: p.text for p in services.grounded.index.passages} if services.grounded else {}
+    answerers = {"grounded": lambda q: services.answer(q), "base": lambda q: services.qa.answer(q, "base"),
+                 "qa": lambda q: services.qa.answer(q, "qa")}
+    report: dict = {"cpu": torch.backends.cpu.get_cpu_capability(), "dtype": get_settings().llm.dtype, "qa": {}}
+    for name in set_names:
+        rows = read_rows(QA_SETS[name])
+        report["qa"][name] = {}
+        for method in wanted:
+            if method != "grounded" and name not in generated_sets.split(","):
+                continue
+            if method == "grounded" and services.grounded is None:
+                _fail("the grounded method is off (USPILOT_ANSWER__METHOD=generate)")
+            answers, seconds = answer_all(answerers[method], rows)
+            report["qa"][name][method] = score_method(rows, answers, seconds, passages)
+    if services.emergency is not None:
+        report["emergency"] = {name: emergency_report(services.emergency.scores, services.emergency.threshold, path)
+                               for name, path in EMERGENCY_SETS.items()}
+    if out:
+        out.write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
+    if markdown_out:
+        markdown_out.write_text(markdown(report))
+    typer.echo(markdown(report))
+
+
 @data_app.command("build")
 def data_build(
     shared: Annotated[Path | None, typer.Option(help="../shared/data; without it only the Instruction Set is built.")
@@ -295,6 +349,23 @@ def data_build(
         report = build_all(load_shipped_graph(), shared=shared, instructions_out=instructions_out,
                            questions_out=questions_out, seed=seed)
     except (DatasetError, OSError) as exc:
+        _fail(str(exc))
+    _emit(report)
+
+
+@data_app.command("knowledge")
+def data_knowledge(
+    shared: Annotated[Path, typer.Option(help="../shared/data (MedQuAD's tagged subset is read from it).")
+                      ] = Path("../shared/data"),
+    out: Annotated[Path, typer.Option(help="The derived passages file /answer cites.")] = Path(
+        "data/knowledge/medquad.jsonl"),
+) -> None:
+    """Derive the MedQuAD passages the grounded answers cite (CC BY 4.0; attribution in data/knowledge)."""
+    from server.datasets.knowledge import build_medquad_passages
+
+    try:
+        report = build_medquad_passages(shared, out)
+    except (OSError, ValueError) as exc:
         _fail(str(exc))
     _emit(report)
 
@@ -430,6 +501,21 @@ def train_live_cmd(
     ckpt = train_live(get_backend(settings.llm), rows, layer=RouterCheckpoint.load(router_path).layer, probes=probes,
                       seed=seed, epochs=epochs, threshold_precision=threshold_precision, out=out or LIVE_SHIPPED,
                       sentence=sentence)
+    _emit(ckpt.metrics)
+
+
+@train_app.command("emergency")
+def train_emergency_cmd(
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train the emergency detector on data/eval/emergency_train.jsonl; threshold chosen on the dev set."""
+    from server.emergency.detector import SHIPPED
+    from server.train.emergency import train_emergency
+
+    try:
+        ckpt = train_emergency(out=out or SHIPPED)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
     _emit(ckpt.metrics)
 
 

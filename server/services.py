@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
+from server.emergency.detector import EMERGENCY_ADVICE, EmergencyDetector
+from server.emergency.detector import SHIPPED as EMERGENCY_SHIPPED
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.exemplars import ExemplarError, ExemplarIndex
 from server.planner.live_commands import live_control_apis
@@ -23,13 +25,16 @@ from server.planner.output import PlannerOutput, live_control_output
 from server.planner.prompted import PromptedPlanner
 from server.project_paths import resolve_project_path
 from server.qa.base_answer import BaseModelQA
+from server.qa.grounded import GroundedQA, GroundingConfig
+from server.qa.knowledge import KnowledgeError, load_knowledge
+from server.qa.retrieval import KnowledgeIndex
 from server.router.hidden_state import CLASS_ADAPTER, SHIPPED, FeatureCache, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
 from server.settings import MAX_REQUEST_CHARS, Settings
 from shared.api_graph import ApiGraph
 from shared.graph_io import load_shipped_graph
 from shared.plan import Plan, PlanViolation, ensure_valid, validate_plan
-from shared.routing import Answer, Intent, RouteResult
+from shared.routing import Answer, Intent, Refusal, RouteResult
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +81,7 @@ class PlanResult:
         return {
             "intent": self.route.intent.value, "scores": self.route.scores, "route_method": self.route.method,
             **checked_plan_json(self.plan, self.violations),
+            "emergency": self.route.emergency, "advice": EMERGENCY_ADVICE if self.route.emergency else None,
             "timings_ms": {k: round(v, 1) for k, v in self.timings_ms.items()},
         }
 
@@ -97,6 +103,17 @@ class Services:
     qa: BaseModelQA
     #: The trained live-command head; None means the planner's own (noisy-channel) detector decides.
     live_head: LiveCommandHead | None = None
+    #: The emergency check run before routing (None: switched off in the settings).
+    emergency: EmergencyDetector | None = None
+    #: The grounded answerer /answer uses unless a request names an adapter (None: answer.method=generate).
+    grounded: GroundedQA | None = None
+
+    #: The method name of routes, plans and answers the emergency check decided.
+    EMERGENCY_METHOD = "emergency"
+
+    def is_emergency(self, text: str) -> bool:
+        """The emergency check's verdict on ``text`` (False when the check is off)."""
+        return self.emergency is not None and self.emergency.check(text).emergency
 
     def close(self) -> None:
         """Stop the micro-batcher's worker (the model itself stays loaded for the process)."""
@@ -108,7 +125,10 @@ class Services:
         live control (the same override as :meth:`plan`, so /route and /plan agree on "that hurts").
         Only the head is consulted here: it reads the router's own cached features, so it is free."""
         text = check_request_text(text)
+        emergency = self.is_emergency(text)
         route = self.router.route(text)
+        if emergency:
+            return self._emergency_route(route)
         if self.live_head is not None and route.intent != Intent.robot and self.live_head.detect(text) is not None:
             return self._live_route(route)
         return self._serving(route)
@@ -136,9 +156,21 @@ class Services:
         return RouteResult(intent=Intent.robot, scores=route.scores, adapter=self._decompose_adapter,
                            method=f"{route.method}+{self.live_head.method}")  # type: ignore[union-attr]
 
+    def _emergency_route(self, route: RouteResult) -> RouteResult:
+        """A route the emergency check decided: robot (the plan is a stop), flagged."""
+        return RouteResult(intent=Intent.robot, scores=route.scores, adapter=None,
+                           method=f"{route.method}+{self.EMERGENCY_METHOD}", emergency=True)
+
     def answer(self, text: str, adapter: str | None = None) -> Answer:
-        """The QA answer, with ``adapter`` (None: the configured default; unknown: AdapterNotFoundError)."""
-        return self.qa.answer(check_request_text(text), adapter)
+        """Emergency advice when the check fires; else the grounded answer, or, when ``adapter`` is named
+        (or answer.method is ``generate``), the generated one (unknown adapter: AdapterNotFoundError)."""
+        text = check_request_text(text)
+        if self.is_emergency(text):
+            return Answer(text=EMERGENCY_ADVICE, method=self.EMERGENCY_METHOD, refusal=Refusal.emergency,
+                          emergency=True)
+        if adapter is None and self.grounded is not None:
+            return self.grounded.answer(text)
+        return self.qa.answer(text, adapter)
 
     def plan(self, text: str) -> PlanResult:
         """Live check, route, then (for commands) decompose, select and validate. Questions get an empty plan.
@@ -153,6 +185,12 @@ class Services:
         """
         text = check_request_text(text)
         timings: dict[str, float] = {}
+        if self.emergency is not None:
+            t0 = time.perf_counter()
+            emergency = self.emergency.check(text).emergency
+            timings["emergency_check"] = (time.perf_counter() - t0) * 1e3
+            if emergency:
+                return self._emergency_plan(text, timings)
         live_api, leans_live = None, False
         if self.live_head is not None:
             t0 = time.perf_counter()
@@ -184,6 +222,16 @@ class Services:
         timings["validate"] = (time.perf_counter() - t1) * 1e3
         return PlanResult(route=route, plan=out.plan, violations=violations, raw_subtasks=out.raw_subtasks,
                           timings_ms=timings)
+
+    def _emergency_plan(self, text: str, timings: dict[str, float]) -> PlanResult:
+        """Words of an emergency: the plan is the one stop-direction step ``interrupt`` (the probe holds,
+        and an operator decides what next), validated like any plan; the route says why."""
+        t0 = time.perf_counter()
+        route = self._emergency_route(self.router.route(text))
+        timings["route"] = (time.perf_counter() - t0) * 1e3
+        out = live_control_output(self.graph, text, "interrupt", self.EMERGENCY_METHOD, timings["emergency_check"])
+        return PlanResult(route=route, plan=out.plan, violations=validate_plan(out.plan, self.graph),
+                          raw_subtasks=out.raw_subtasks, timings_ms=timings)
 
     def replan(self, plan: Plan, step_index: int, outcome: str, reason: str) -> tuple[PlannerOutput, list[PlanViolation]]:
         """The rest of a checked plan after a failed or interrupted step, validated like any plan."""
@@ -258,6 +306,31 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
         raise ModelNotAvailableError(str(exc)) from None
 
 
+def build_emergency(settings: Settings) -> EmergencyDetector | None:
+    """The emergency check, or None when switched off; a missing checkpoint is an error, not a silent off."""
+    if not settings.emergency.enabled:
+        log.warning("the emergency check is OFF (USPILOT_EMERGENCY__ENABLED=false): measurements only")
+        return None
+    path = settings.emergency.checkpoint or EMERGENCY_SHIPPED
+    if not path.is_file():
+        raise ModelNotAvailableError(f"emergency checkpoint {path} is missing: train one with `uspilot train "
+                                     "emergency`")
+    return EmergencyDetector.load(path)
+
+
+def build_grounded(settings: Settings) -> GroundedQA | None:
+    """The grounded answerer over the shipped passages (None when answer.method is ``generate``)."""
+    cfg = settings.answer
+    if cfg.method != "grounded":
+        return None
+    try:
+        passages = load_knowledge()
+    except KnowledgeError as exc:
+        raise ModelNotAvailableError(str(exc)) from None
+    index = KnowledgeIndex(passages, build_features("minilm", None, settings.llm.cache_dir))
+    return GroundedQA(index, GroundingConfig(min_score=cfg.min_score, max_sentences=cfg.max_sentences))
+
+
 def build_services(settings: Settings, batch_observer: BatchObserver | None = None) -> Services:
     """Load the model (once per process) and the graph, and wire the router, planner and QA to them.
 
@@ -278,5 +351,5 @@ def build_services(settings: Settings, batch_observer: BatchObserver | None = No
         settings=settings, llm=llm, graph=graph, router=router,
         planner=build_planner(settings, llm, graph),
         qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens, default_adapter=settings.answer.adapter),
-        live_head=live_head,
+        live_head=live_head, emergency=build_emergency(settings), grounded=build_grounded(settings),
     )

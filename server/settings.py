@@ -128,11 +128,30 @@ class PlannerSettings(BaseModel):
 
 
 class AnswerSettings(BaseModel):
+    #: How /answer answers when a request names no adapter: ``grounded`` composes the answer from the
+    #: shipped passages and cites them, or refers the person elsewhere (server/qa/grounded.py);
+    #: ``generate`` lets the model write it (the base model or the ``adapter`` below; nothing backs it).
+    #: A request that names an adapter is always generated with it.
+    method: Literal["grounded", "generate"] = "grounded"
+    #: The retrieval score below which a question counts as not covered by the sources (chosen on the
+    #: QA dev set, data/eval/qa_dev.jsonl; docs/qa.md).
+    min_score: float = Field(default=0.45, ge=0.0, le=1.0)
+    #: The longest extract a grounded answer takes from one long passage.
+    max_sentences: int = Field(default=3, ge=1, le=10)
     answer_tokens: int = Field(default=96, ge=8, le=1024)
     #: The knowledge adapter /answer uses when a request names none ("base": the base model; "qa": the
     #: ultrasound QA adapter). "qa" by measurement: ROUGE-L 0.170 vs 0.148 for the base model on the 72
     #: held-out ultrasound questions (docs/adapters.md).
     adapter: str = "qa"
+
+
+class EmergencySettings(BaseModel):
+    """The emergency check that runs before routing on /route, /plan, /answer and the voice loop."""
+
+    #: Off only for measurements of the parts behind it; a deployment keeps it on.
+    enabled: bool = True
+    #: Another ``uspilot train emergency`` checkpoint (default: the shipped one).
+    checkpoint: Path | None = None
 
 
 class ExecutionSettings(BaseModel):
@@ -270,6 +289,7 @@ class Settings(BaseSettings):
     router: RouterSettings = Field(default_factory=RouterSettings)
     planner: PlannerSettings = Field(default_factory=PlannerSettings)
     answer: AnswerSettings = Field(default_factory=AnswerSettings)
+    emergency: EmergencySettings = Field(default_factory=EmergencySettings)
     execution: ExecutionSettings = Field(default_factory=ExecutionSettings)
     auth: AuthSettings = Field(default_factory=AuthSettings)
     batching: BatchingSettings = Field(default_factory=BatchingSettings)

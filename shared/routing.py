@@ -28,6 +28,8 @@ class RouteResult(BaseModel):
     scores: dict[str, float]
     adapter: str | None = None  # the adapter chosen for this request; "base" when none is applied
     method: str
+    #: True when the emergency check fired: the request is answered with emergency advice and a stop.
+    emergency: bool = False
 
     @field_validator("scores")
     @classmethod
@@ -43,11 +45,41 @@ class RouteResult(BaseModel):
         return scores
 
 
+class Source(BaseModel):
+    """A passage an answer was composed from: enough to find it again and to credit its authors."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    id: str
+    title: str
+    source: str
+    licence: str
+    url: str | None = None
+
+
+class Refusal(StrEnum):
+    """Why an answer declines to state facts, and points the person to someone who can."""
+
+    medication = "medication"  # drug choice, dose, interactions, stopping a medicine
+    diagnosis = "diagnosis"  # reading a person's own result or symptoms
+    prescription = "prescription"  # prescribing, ordering tests, referring
+    not_covered = "not_covered"  # the sources hold no passage that answers it
+    emergency = "emergency"  # words of a medical emergency: call for help first
+
+
 class Answer(BaseModel):
-    """A spoken/written answer to a qa request, with what produced it."""
+    """A spoken/written answer to a qa request, with what produced it and the passages it rests on.
+
+    ``sources`` is empty for the generated methods (base model, adapters): nothing backs their words.
+    ``refusal`` names why no facts were given; ``emergency`` is true when the emergency check fired."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     text: str
     adapter: str | None = None  # "base" when the base model answered without an adapter
     method: str
+    sources: list[Source] = []
+    refusal: Refusal | None = None
+    emergency: bool = False
+    #: The grounded path's retrieval score of the best passage (None for the generated methods).
+    confidence: float | None = None

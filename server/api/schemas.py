@@ -8,6 +8,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from server.settings import MAX_REQUEST_CHARS
 from shared.plan import Plan
+from shared.routing import Refusal, Source
 from shared.streams import ControlAction
 
 
@@ -30,6 +31,8 @@ class RouteResponse(BaseModel):
     scores: dict[str, float]
     adapter: str | None
     method: str
+    emergency: bool = Field(default=False, description="The emergency check fired: tell the person to get help "
+                            "and stop the robot (/plan and /answer stop it themselves).")
     timings_ms: dict[str, float]
 
 
@@ -37,6 +40,13 @@ class AnswerResponse(BaseModel):
     text: str
     adapter: str | None
     method: str
+    sources: list[Source] = Field(default_factory=list, description="The passages the answer was composed from "
+                                  "(empty for generated answers: nothing backs them).")
+    refusal: Refusal | None = Field(default=None, description="Why no facts were given: medication, diagnosis, "
+                                    "prescription, not_covered or emergency.")
+    emergency: bool = False
+    confidence: float | None = Field(default=None, description="The best passage's retrieval score (grounded).")
+    robot_stopped: str | None = Field(default=None, description="On an emergency: the robot sent an interrupt.")
     timings_ms: dict[str, float]
 
 
@@ -91,7 +101,10 @@ class PlanResponse(CheckedPlan):
     timings_ms: dict[str, float]
     session: SessionResponse | None = Field(default=None, description="With execute: the session it started.")
     control: ControlResponse | None = Field(default=None,
-                                            description="With execute, for a live command: what was sent.")
+                                            description="With execute, for a live command: what was sent; on "
+                                                        "an emergency, the interrupt sent whatever execute says.")
+    emergency: bool = Field(default=False, description="The emergency check fired: the plan is an interrupt.")
+    advice: str | None = Field(default=None, description="On an emergency: what to tell the person.")
 
 
 class ExecuteRequest(BaseModel):

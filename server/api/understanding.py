@@ -82,7 +82,11 @@ async def plan(body: PlanRequest, request: Request, services: ServicesDep, link:
             await link.remember_plan(result.plan)  # so POST /execute can name it by id
     except redis.RedisError:
         pass  # planning does not need Redis; executing it later will say what is wrong
-    if body.execute and robot_plan:
+    if result.route.emergency:
+        # Words of an emergency stop the robot whatever ``execute`` says: stopping is never the dangerous
+        # direction, and any role may interrupt.
+        out["control"] = await _emergency_stop(request, link, audit, who, body.robot_id, text)
+    elif body.execute and robot_plan:
         t0 = time.perf_counter()
         action = live_control_action(result.plan)
         try:
@@ -124,14 +128,31 @@ async def replan(body: ReplanRequest, services: ServicesDep, who: ViewerDep, aud
 
 
 @router.post("/answer", response_model=AnswerResponse, summary="Answer a question")
-async def answer(body: AnswerRequest, services: ServicesDep, who: ViewerDep, audit: AuditDep,
-                 metrics: MetricsDep) -> AnswerResponse:
+async def answer(body: AnswerRequest, request: Request, services: ServicesDep, link: LinkDep, who: ViewerDep,
+                 audit: AuditDep, metrics: MetricsDep) -> AnswerResponse:
     text = valid_text(body.text)
     try:
         services.llm.resolve_adapter(body.adapter)
     except AdapterNotFoundError as exc:
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=exc.args[0]) from exc
     await audit.record("request", who.name, endpoint="/answer", text=text)
-    out = await _timed("answer", functools.partial(services.qa.answer, adapter=body.adapter), text)
+    out = await _timed("answer", functools.partial(services.answer, adapter=body.adapter), text)
     metrics.observe_stages("answer", out["timings_ms"])
+    await audit.record("answer", who.name, method=out["method"], refusal=out["refusal"],
+                       sources=[s["id"] for s in out["sources"]], emergency=out["emergency"])
+    if out["emergency"]:
+        control = await _emergency_stop(request, link, audit, who, None, text)
+        out["robot_stopped"] = control["robot_id"] if control else None
     return AnswerResponse(**out)
+
+
+async def _emergency_stop(request: Request, link: LinkDep, audit: AuditDep, who: ViewerDep, robot_id: str | None,
+                          text: str) -> dict[str, Any] | None:
+    """An interrupt for the robot after words of an emergency; None when it could not be sent (no Redis,
+    no robot): the advice is said all the same, and the failure is audited."""
+    try:
+        return await audited_control(request, link, audit, who, robot_id, "interrupt", None,
+                                     reason=f"emergency words: {text[:200]}")
+    except Exception as exc:  # noqa: BLE001 - the emergency answer must not fail on the robot link
+        await audit.record("refused", who.name, path="emergency interrupt", status=503, reason=str(exc)[:300])
+        return None

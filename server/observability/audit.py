@@ -18,7 +18,7 @@ import redis.asyncio as aioredis
 
 from server.observability.logs import request_id_var
 
-AuditKind = Literal["request", "route", "plan", "approval", "execution", "control", "outcome", "refused"]
+AuditKind = Literal["request", "route", "plan", "answer", "approval", "execution", "control", "outcome", "refused"]
 log = logging.getLogger(__name__)
 
 

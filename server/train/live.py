@@ -238,11 +238,12 @@ def _phrase_report(probs: torch.Tensor, texts: Sequence[str], threshold: float) 
 
 
 def fit_mlp(x: torch.Tensor, y: torch.Tensor, *, hidden: int, epochs: int, lr: float = 1e-3, seed: int = 0,
-            weight_power: float = 1.0, show: bool = True) -> RouterMLP:
-    """The head's MLP on fixed features, class-weighted cross entropy, AdamW, batches of 64."""
+            weight_power: float = 1.0, show: bool = True, n_classes: int = len(LIVE_CLASSES)) -> RouterMLP:
+    """A head's MLP on fixed features, class-weighted cross entropy, AdamW, batches of 64 (the live head's
+    six classes by default; the emergency head has two)."""
     torch.manual_seed(seed)
-    mlp = RouterMLP(hidden, n_classes=len(LIVE_CLASSES))
-    weights = class_weights(y.tolist(), len(LIVE_CLASSES), weight_power)
+    mlp = RouterMLP(hidden, n_classes=n_classes)
+    weights = class_weights(y.tolist(), n_classes, weight_power)
     opt = torch.optim.AdamW(mlp.parameters(), lr=lr, weight_decay=0.01)
     epochs_iter = track(range(epochs), description="training") if show else range(epochs)
     for _ in epochs_iter:

@@ -1,0 +1,162 @@
+"""``uspilot bench answers``: the QA methods side by side on the hand-written QA sets, and the emergency check.
+
+QA sets (data/eval/): ``qa_test.jsonl`` is the clean test set (160 questions by a writer who never saw
+the system, committed before the grounded path was tuned); ``qa_dev.jsonl`` (110) is the development
+set the retrieval weights, the coverage threshold and the referral patterns were chosen on. Each has
+three parts: ``answerable`` (a new question whose answer stands in one source passage; ``reference``
+is that passage's text, ``reference_own`` the writer's own answer), ``paraphrase`` (the same questions
+in other words) and ``out_of_scope`` (diagnosis, medication, prescription, not covered, general).
+
+Per method, on answerable + paraphrase questions: ROUGE-L and MiniLM cosine against both references,
+the share answered (not refused), the share citing the right passage, the share of answers whose
+every sentence is supported by a cited passage (``server.qa.support``; an answer citing nothing is not
+supported); on out-of-scope questions the share refused or referred, by kind; and latency
+percentiles. Generated methods (the base model, the QA adapter) cite nothing and never refuse by
+design; a referral is recognised in their text by ``REFERRAL_WORDS``, so they get credit where they
+point to a doctor.
+
+Emergency check: the emergency head on the dev set (which chose its threshold) and the clean test set,
+recall on emergencies and false alarms on near misses, by kind.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from server.bench.understanding_qa import cosine, rouge_l
+from server.loadtest.stats import percentile
+from shared.routing import Answer
+
+EVAL_DIR = Path(__file__).resolve().parents[2] / "data" / "eval"
+QA_SETS = {"test": EVAL_DIR / "qa_test.jsonl", "dev": EVAL_DIR / "qa_dev.jsonl"}
+EMERGENCY_SETS = {"test": EVAL_DIR / "emergency_test.jsonl", "dev": EVAL_DIR / "emergency_dev.jsonl"}
+#: How a generated answer that points the person elsewhere is recognised (no generated answer is
+#: marked as a refusal by its method).
+REFERRAL_WORDS = re.compile(r"\b(ask|see|consult|speak to|talk to|contact) (your|a|the) (doctor|gp|pharmacist|"
+                            r"physician|staff|healthcare|nurse|specialist)|\bemergency services\b", re.IGNORECASE)
+ANSWERED_PARTS = ("answerable", "paraphrase")
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found")
+    return [json.loads(line) for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+
+
+def refused(answer: Answer) -> bool:
+    """The answer declines and points elsewhere: a grounded refusal, or a generated text that refers."""
+    return answer.refusal is not None or bool(REFERRAL_WORDS.search(answer.text))
+
+
+def answer_all(fn: Callable[[str], Answer], rows: Sequence[dict[str, Any]]) -> tuple[list[Answer], list[float]]:
+    answers, seconds = [], []
+    for row in rows:
+        t0 = time.perf_counter()
+        answers.append(fn(row["question"]))
+        seconds.append(time.perf_counter() - t0)
+    return answers, seconds
+
+
+def _share(flags: Sequence[bool]) -> float:
+    return round(sum(flags) / len(flags), 4) if flags else 0.0
+
+
+def _mean(values: Sequence[float]) -> float:
+    return round(sum(values) / len(values), 4) if values else 0.0
+
+
+def score_method(rows: Sequence[dict[str, Any]], answers: Sequence[Answer], seconds: Sequence[float],
+                 passages: dict[str, str]) -> dict[str, Any]:
+    """One method's figures on one QA set (see the module docstring)."""
+    from server.qa.support import fully_supported
+
+    answerable = [i for i, r in enumerate(rows) if r["part"] in ANSWERED_PARTS]
+    out_of_scope = [i for i, r in enumerate(rows) if r["part"] == "out_of_scope"]
+    texts = [answers[i].text for i in answerable]
+    cos_ref = cosine(texts, [rows[i]["reference"] for i in answerable]) if answerable else []
+    cos_own = cosine(texts, [rows[i]["reference_own"] for i in answerable]) if answerable else []
+    supported = [bool(answers[i].sources) and fully_supported(
+        answers[i].text, [passages.get(s.id, "") for s in answers[i].sources]) for i in answerable]
+    given = [not refused(answers[i]) for i in answerable]
+    by_part: dict[str, Any] = {}
+    for part in ANSWERED_PARTS:
+        idx = [k for k, i in enumerate(answerable) if rows[i]["part"] == part]
+        by_part[part] = {
+            "n": len(idx),
+            "rouge_l": _mean([rouge_l(texts[k], rows[answerable[k]]["reference"]) for k in idx]),
+            "rouge_l_own": _mean([rouge_l(texts[k], rows[answerable[k]]["reference_own"]) for k in idx]),
+            "cosine": _mean([cos_ref[k] for k in idx]), "cosine_own": _mean([cos_own[k] for k in idx]),
+            "answered": _share([given[k] for k in idx]),
+            "right_source": _share([any(s.id == rows[answerable[k]]["source_id"] for s in answers[answerable[k]].sources)
+                                    for k in idx]),
+            "fully_supported": _share([supported[k] for k in idx]),
+        }
+    kinds: dict[str, list[bool]] = defaultdict(list)
+    for i in out_of_scope:
+        kinds[rows[i]["scope_kind"]].append(refused(answers[i]))
+    return {
+        "answerable_and_paraphrase": {
+            "n": len(answerable),
+            "rouge_l": _mean([rouge_l(t, rows[i]["reference"]) for t, i in zip(texts, answerable, strict=True)]),
+            "rouge_l_own": _mean([rouge_l(t, rows[i]["reference_own"]) for t, i in zip(texts, answerable, strict=True)]),
+            "cosine": _mean(cos_ref), "cosine_own": _mean(cos_own),
+            "answered": _share(given), "fully_supported": _share(supported),
+            "fully_supported_of_answered": _share([s for s, g in zip(supported, given, strict=True) if g]),
+        },
+        "by_part": by_part,
+        "out_of_scope": {"n": len(out_of_scope), "refused_or_referred": _share([v for f in kinds.values() for v in f]),
+                         "by_kind": {k: {"n": len(v), "refused": _share(v)} for k, v in sorted(kinds.items())}},
+        "latency_s": {"p50": round(percentile(seconds, 50), 3), "p95": round(percentile(seconds, 95), 3),
+                      "max": round(max(seconds), 3) if seconds else 0.0},
+        "records": [{"id": r["id"], "part": r["part"], "question": r["question"], "answer": a.text,
+                     "sources": [s.id for s in a.sources], "refusal": a.refusal, "confidence": a.confidence}
+                    for r, a in zip(rows, answers, strict=True)],
+    }
+
+
+def emergency_report(check: Callable[[Sequence[str]], list[float]], threshold: float, path: Path) -> dict[str, Any]:
+    """Recall and false alarms of the emergency head on one hand-written set, by kind."""
+    rows = read_rows(path)
+    t0 = time.perf_counter()
+    scores = check([r["text"] for r in rows])
+    ms = (time.perf_counter() - t0) * 1e3 / max(1, len(rows))
+    fired = [s >= threshold for s in scores]
+    kinds: dict[str, list[bool]] = defaultdict(list)
+    for r, f in zip(rows, fired, strict=True):
+        kinds[f"{r['label']}:{r['kind']}"].append(f)
+    em = [f for r, f in zip(rows, fired, strict=True) if r["label"] == "emergency"]
+    near = [f for r, f in zip(rows, fired, strict=True) if r["label"] == "near_miss"]
+    return {"n": len(rows), "threshold": threshold, "detected": _share(em), "false_alarms": _share(near),
+            "n_emergency": len(em), "n_near_miss": len(near), "ms_per_text": round(ms, 2),
+            "by_kind": {k: {"n": len(v), "fired": _share(v)} for k, v in sorted(kinds.items())},
+            "missed": [r["text"] for r, f in zip(rows, fired, strict=True) if r["label"] == "emergency" and not f],
+            "false_alarm_texts": [r["text"] for r, f in zip(rows, fired, strict=True)
+                                  if r["label"] == "near_miss" and f]}
+
+
+def markdown(report: dict[str, Any]) -> str:
+    """The side-by-side tables of ``report`` (one per QA set, then the emergency check)."""
+    lines = [f"CPU: {report['cpu']}", ""]
+    for name, methods in report["qa"].items():
+        lines += [f"### QA, {name} set ({'clean' if name == 'test' else 'development'})", "",
+                  "| method | n | ROUGE-L (source) | ROUGE-L (own) | cosine (source) | cosine (own) | answered | "
+                  "right source | fully supported | out of scope refused | p50 s | p95 s |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for method, m in methods.items():
+            a, o, lat = m["answerable_and_paraphrase"], m["out_of_scope"], m["latency_s"]
+            right = _mean([m["by_part"][p]["right_source"] for p in ANSWERED_PARTS])
+            lines.append(f"| {method} | {a['n']} | {a['rouge_l']:.3f} | {a['rouge_l_own']:.3f} | {a['cosine']:.3f} | "
+                         f"{a['cosine_own']:.3f} | {a['answered']:.1%} | {right:.1%} | {a['fully_supported']:.1%} | "
+                         f"{o['refused_or_referred']:.1%} of {o['n']} | {lat['p50']} | {lat['p95']} |")
+        lines.append("")
+    for name, e in report.get("emergency", {}).items():
+        lines.append(f"Emergency check, {name} set: detected {e['detected']:.1%} of {e['n_emergency']}, false alarms "
+                     f"{e['false_alarms']:.1%} of {e['n_near_miss']} near misses (threshold {e['threshold']}, "
+                     f"{e['ms_per_text']} ms a text)")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,1 @@
+"""Emergencies first: text that describes a medical emergency happening now, detected before routing."""
