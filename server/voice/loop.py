@@ -168,6 +168,10 @@ class VoiceLoop:
     def _respond(self, turn: VoiceTurn) -> str:
         out = self.understanding.plan(turn.command)
         turn.intent = out["intent"]
+        if out.get("emergency"):
+            # Emergency words: the plan is an interrupt (sent by POST /plan itself); say what to do.
+            turn.apis = [s["api"] for s in out["steps"]]
+            return str(out["advice"])
         if turn.intent == "robot":
             turn.plan_id, turn.valid = out["plan_id"], out["valid"]
             turn.apis = [s["api"] for s in out["steps"]]

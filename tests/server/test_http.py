@@ -41,7 +41,10 @@ def test_plan_endpoint_for_a_question_has_no_steps(client: TestClient) -> None:
 
 def test_answer_endpoint(client: TestClient) -> None:
     body = client.post("/answer", json={"text": "What is an ultrasound gel for?"}).json()
-    assert body["text"] and body["method"] == "llama-adapter" and body["adapter"] == "qa"  # the default, by measurement
+    assert body["method"] == "grounded-extractive" and body["sources"], body  # the default: quoted, with sources
+    adapted = client.post("/answer", json={"text": "What is an ultrasound gel for?", "adapter": "qa"}).json()
+    assert adapted["text"] and adapted["method"] == "llama-adapter" and adapted["adapter"] == "qa"
+    assert adapted["sources"] == []  # a generated answer cites nothing
     base = client.post("/answer", json={"text": "What is an ultrasound gel for?", "adapter": "base"}).json()
     assert base["text"] and base["method"] == "base-model" and base["adapter"] == "base"
 

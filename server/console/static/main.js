@@ -105,6 +105,26 @@ function showPlan(plan) {
   $("execute").disabled = !plan.valid || !plan.steps.length;
 }
 
+/** An answer with the passages it quotes (id, title, licence), or a referral / emergency advice. */
+function showAnswer(ans) {
+  const box = $("answer");
+  const text = document.createElement("p");
+  text.textContent = ans.text;
+  box.replaceChildren(text);
+  box.classList.toggle("emergency", Boolean(ans.emergency));
+  if (ans.sources && ans.sources.length) {
+    const list = document.createElement("ul");
+    list.className = "sources";
+    list.replaceChildren(...ans.sources.map((s) => {
+      const li = document.createElement("li");
+      li.textContent = `Source: ${s.title} (${s.source}, ${s.licence}${s.url ? `, ${s.url}` : ""}) [${s.id}]`;
+      return li;
+    }));
+    box.append(list);
+  }
+  box.hidden = false;
+}
+
 async function submit(text) {
   clearError();
   $("answer").hidden = true;
@@ -113,12 +133,17 @@ async function submit(text) {
   try {
     const out = await api("/plan", { method: "POST", body: { text, robot_id: state.robot } });
     showRoute(out);
-    if (out.intent === "unsure") {
+    if (out.emergency) {
+      // The server has already sent the interrupt; say what to do, loudly, and show no plan to run.
+      showAnswer({ text: out.advice, sources: [], emergency: true });
+      log("EMERGENCY words: the robot was told to interrupt");
+    } else if (out.intent === "unsure") {
       $("answer").hidden = false;
       $("answer").textContent = "Not sure what you mean: please rephrase.";
     } else if (out.intent !== "robot") {
       const ans = await api("/answer", { method: "POST", body: { text } });
-      $("answer").hidden = false; $("answer").textContent = ans.text;
+      showAnswer(ans);
+      log(`answer (${ans.refusal ? `referred: ${ans.refusal}` : `${ans.sources.length} source(s)`})`);
     } else if (out.valid && out.steps.length === 1 && out.steps[0].api in CONTROL_APIS) {
       const s = out.steps[0];
       await control(CONTROL_APIS[s.api], s.args.delta_n);
