@@ -35,6 +35,15 @@ log = logging.getLogger(__name__)
 MAX_FORCE_LOG = 300_000
 
 
+def failure_reason(api: str, exc: BaseException) -> str:
+    """The words a failed step reports: the exception's message, or its type where it has none.
+
+    Why: the step event's detail is all the server, the session and the operator see of a failure, so it
+    must never be empty, whatever a skill raised.
+    """
+    return str(exc) or f"{api}: {type(exc).__name__} (raised without a message)"
+
+
 @dataclass
 class RecordingGuard:
     """Wraps the daemon's guard: logs the contact force for the report, paces to wall-clock if asked."""
@@ -140,13 +149,14 @@ class SimRunner:
         try:
             out = StepOutcome("completed", "", skill(sctx, full_args))
         except (SkillError, PreconditionError) as exc:
-            out = StepOutcome("failed", str(exc))
+            out = StepOutcome("failed", failure_reason(api, exc))
         except MotionInterrupted as exc:
-            out = StepOutcome("interrupted", str(exc))
+            out = StepOutcome("interrupted", failure_reason(api, exc))
         except ProtectiveStop as exc:
-            out = StepOutcome("failed", f"protective stop: {exc.reason}; the probe was retracted")
+            out = StepOutcome("failed", f"protective stop: {exc.reason}; the probe was retracted",
+                              {"protective_stop": exc.reason})
         except ValueError as exc:  # the motion planner found a pose out of reach: nothing moved towards it
-            out = StepOutcome("failed", f"{api}: cannot plan the motion: {exc}")
+            out = StepOutcome("failed", f"{api}: cannot plan the motion: {exc or type(exc).__name__}")
         finally:
             self.motion.guard = AlwaysRun(keep=False)
         if self.motion.setpoint_clamps:  # live force requests outside the controller's range: say so

@@ -131,6 +131,15 @@ def reset_robot_latch(config: DaemonConfig, *, operator: str, note: str = "") ->
                        audit_maxlen=config.maxlen.audit)
 
 
+def step_end_detail(step_index: int, status: str, detail: str) -> str:
+    """The reason a step that did not complete reports on its event and in the plan's outcome.
+
+    Why: that detail is all the server, the session and the operator see of why a plan stopped; a runner
+    that gives none once left only "safe stop: step 2 failed" in the log. An empty one is named as such.
+    """
+    return detail or f"step {step_index} {status}: the runner gave no reason"
+
+
 def _json_safe(result: dict[str, Any]) -> dict[str, Any]:
     try:
         return json.loads(json.dumps(result, allow_nan=False))
@@ -565,6 +574,8 @@ class Agent:
         """Step ``at`` ended with ``status`` (failed/interrupted, or skipped when the plan was stopped
         between steps); every later step is skipped, the arm is stopped, the outcome recorded."""
         plan, key, ev = env.plan, env.idempotency_key, self.events.event
+        detail = step_end_detail(at, status, detail)
+        log.warning("plan %s step %d (%s) %s: %s", plan.plan_id, at, plan.steps[at].api, status, detail)
         self._safe_stop(stop_reason)
         trip = None if self.guard.estopped else runner_trip(self.runner)
         if trip is not None:

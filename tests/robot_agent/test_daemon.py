@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import logging
 import time
 from datetime import UTC, datetime, timedelta
 
@@ -92,6 +93,25 @@ def test_failed_step_skips_the_rest_and_stops_safely(
                     (2, "failed"), (3, "skipped"), (4, "skipped")]
     assert len(runner.safe_stops) == 1
     assert not any(line.startswith(("start kf:3", "start kf:4")) for line in runner.log)
+
+
+@pytest.mark.parametrize(("given", "reported"), [("no contact", "no contact"),
+                                                 ("", "step 2 failed: the runner gave no reason")])
+def test_a_failed_step_says_why_in_the_agent_log_on_its_event_and_in_the_outcome(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str, caplog: pytest.LogCaptureFixture,
+    given: str, reported: str,
+) -> None:
+    """The log's "safe stop: step 2 failed" alone did not say why; the event is what the session shows."""
+    runner = FakeRunner(cycles=2, fail_api="change_probe", fail_detail=given)
+    with caplog.at_level(logging.WARNING, logger="robot_agent.daemon.agent"), \
+            running_agent(agent_config(stream_names, redis_url), runner):
+        send_command(redis_client, stream_names, make_plan(), "why")
+        outcome = wait_for(lambda: _outcome(redis_client, stream_names, "why"), what="outcome")
+    failed = [e for e in events(redis_client, stream_names, "why") if e.status == "failed"]
+    assert [(e.step_index, e.detail) for e in failed] == [(2, reported)]
+    assert outcome["status"] == "failed" and outcome["detail"] == reported
+    logged = [r.getMessage() for r in caplog.records if r.name == "robot_agent.daemon.agent"]
+    assert any(m.endswith(f"step 2 (change_probe) failed: {reported}") for m in logged), logged
 
 
 def _raw(kind: str = "command", v: str = "1", body: str | None = None) -> dict[str, str]:

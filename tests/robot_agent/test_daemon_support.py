@@ -106,6 +106,7 @@ class FakeRunner:
     cycles: int = 5
     cycle_s: float = 0.0
     fail_api: str | None = None
+    fail_detail: str = "no contact"
     hook: CycleHook | None = None
     log_client: redis.Redis | None = None
     log_key: str | None = None
@@ -141,7 +142,7 @@ class FakeRunner:
                 time.sleep(self.cycle_s)
         if ctx.call.api == self.fail_api:
             self._record(f"fail {tag}")
-            return StepOutcome("failed", "no contact")
+            return StepOutcome("failed", self.fail_detail)
         self._record(f"end {tag}")
         return StepOutcome("completed", result={"api": ctx.call.api, "cycles": n, "setpoint_n": self.setpoint})
 

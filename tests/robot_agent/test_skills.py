@@ -15,8 +15,9 @@ import pytest
 
 from robot_agent.control.cycle import CycleDecision, CycleSample, Verdict
 from robot_agent.protocols import full_exam, sweep_only
-from robot_agent.runner import SimRunner
+from robot_agent.runner import SimRunner, failure_reason
 from robot_agent.settings import AgentSettings
+from robot_agent.skills.context import SkillError
 from robot_agent.skills.registry import SKILLS
 from shared import ApiGraph
 from shared.streams import ReportEnvelope
@@ -259,3 +260,9 @@ def test_a_side_the_organ_does_not_have_is_refused_without_motion(runner: SimRun
     out = runner.run_call(plan_id, 0, "detect_organ", {"organ": "spleen", "side": "right"}, None)
     assert out.status == "failed" and "spleen" in out.detail and "no side 'right'" in out.detail
     assert np.allclose(runner.world.q, q0, atol=1e-6) and runner.state.target is None
+
+
+def test_a_failed_step_always_has_a_reason() -> None:
+    """The step event's detail is all the session shows of a failure: never empty, whatever was raised."""
+    assert failure_reason("detect_organ", SkillError("detect_organ: no patient")) == "detect_organ: no patient"
+    assert failure_reason("detect_organ", SkillError()) == "detect_organ: SkillError (raised without a message)"
