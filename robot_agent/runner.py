@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,6 +43,23 @@ def failure_reason(api: str, exc: BaseException) -> str:
     must never be empty, whatever a skill raised.
     """
     return str(exc) or f"{api}: {type(exc).__name__} (raised without a message)"
+
+
+def watchdog_clock(world: SimWorld, *, realtime: bool) -> Callable[[], float]:
+    """The clock the limiter's watchdog reads: the one the simulated arm moves in.
+
+    Why: the watchdog stops an arm that went on following a stale command while its control loop stalled.
+    Not paced (the default), the physics advances only inside the checked control cycles, so the arm's
+    time is the simulation's: a stall of the process (a full garbage collection of a big process, which
+    holds every thread, or a starved CPU) moves nothing. On the wall clock such stalls of 500-700 ms
+    tripped the watchdog mid-scan on loaded test machines (a protective stop, the robot latched, the
+    following plans refused); on the sim's clock the watchdog trips only if the physics really ran on
+    without a checked cycle. Paced to wall-clock time (``exam.realtime``: the faults bench), the sim
+    stands in for an arm that moves in real time, so it reads the wall clock, as a real robot PC does.
+    """
+    if realtime:
+        return time.monotonic
+    return lambda: world.time
 
 
 @dataclass
@@ -86,7 +104,8 @@ class SimRunner:
         self.motion = MotionController(
             self.world, safety=self.settings.limits, admittance=self.settings.admittance,
             config=MotionConfig(control_rate_hz=self.settings.exam.control_rate_hz), ik=self.settings.ik,
-            on_frame=self.imaging.on_frame, keep_samples=False)
+            on_frame=self.imaging.on_frame, keep_samples=False,
+            watchdog_clock=watchdog_clock(self.world, realtime=self.settings.exam.realtime))
         self.imaging.force_n = lambda: self.motion.admittance.force_n
         self._renderer: Any = None
         self._render_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="render")

@@ -32,9 +32,11 @@ class SafetyLimits(BaseModel):
     near_patient_distance_m: float = 0.04
     #: Trip when a joint comes closer than this to its limit (rad); IK keeps a larger margin.
     joint_limit_margin_rad: float = 0.02
-    #: Trip when no cycle has been checked for this long (wall clock). Generous for the simulated cell,
-    #: where Python on a shared 2-core machine stalls >200 ms under load while the physics (which only
-    #: advances with the cycles) waits; a real robot PC's real-time loop would set ~10-20 ms.
+    #: Trip when no cycle has been checked for this long, on the clock the arm moves in: wall clock on a
+    #: real arm and in the sim paced to it; the sim's own time unpaced, where the physics only advances
+    #: with the checked cycles (``robot_agent.runner.watchdog_clock``). Generous for the paced sim, where
+    #: Python on a shared 2-core machine stalls >200 ms under load; a real robot PC's real-time loop would
+    #: set ~10-20 ms.
     watchdog_timeout_ms: float = 500.0
     #: F/T plausibility. Deeper than ``ft_check_indentation_m`` into the skin, by the patient-surface model
     #: (the sim's ray cast; a real cell's registered surface), the sensor must read at least

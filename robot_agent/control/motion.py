@@ -171,14 +171,20 @@ class MotionController:
                  admittance: AdmittanceConfig | None = None, trajectories: TrajectoryConfig | None = None,
                  config: MotionConfig | None = None, kinematics: ArmKinematics | None = None,
                  ik: IkConfig | None = None, on_frame: FrameHook | None = None,
-                 clock: Callable[[], float] = time.monotonic, keep_samples: bool = True) -> None:
+                 clock: Callable[[], float] = time.monotonic, keep_samples: bool = True,
+                 watchdog_clock: Callable[[], float] | None = None) -> None:
+        """``clock`` times the cycles (wall clock, for the real-time figures); ``watchdog_clock`` is the
+        time the arm moves in, which the limiter's watchdog reads (default: ``clock``, as on a real arm; a
+        simulation that is not paced to wall-clock time passes its own time, see
+        :func:`robot_agent.runner.watchdog_clock`)."""
         self.world = world
         self.guard: CycleGuard = guard or AlwaysRun(keep=False)
         self.config = config or MotionConfig()
         self.trajectories = trajectories or TrajectoryConfig()
         self.kin = kinematics or ArmKinematics(world.xml_path, ik)
         self.kin.tcp_frame = world.tcp_site
-        self.limiter = SafetyLimiter(safety or SafetyLimits(), self.kin.lower, self.kin.upper, clock=clock)
+        self.limiter = SafetyLimiter(safety or SafetyLimits(), self.kin.lower, self.kin.upper,
+                                     clock=watchdog_clock or clock)
         self.admittance = AxialAdmittance(admittance)
         self.on_frame = on_frame
         self.clock = clock
@@ -503,9 +509,10 @@ class MotionController:
                 held = self._decide(self._cycle(self._ik_track(p, R), "scan"))
                 k += 1
                 if self.on_frame is not None and k % frame_every == 0:
-                    t_frame = self.clock()
+                    # Timed on the watchdog's own clock: the excuse is for time the watchdog counted.
+                    t_frame = self.limiter.clock()
                     self.on_frame(self.world, self.world.time)
-                    self.limiter.excuse(self.clock() - t_frame, "the imaging frame")
+                    self.limiter.excuse(self.limiter.clock() - t_frame, "the imaging frame")
                 if s >= path.length - 1e-9 and v <= 1e-6 and not held:
                     self._scan_frame = (point, normal, probe_x)
                     return

@@ -6,8 +6,6 @@ above the safety ceiling. Nothing is stubbed: real Redis, the real daemon, SimRu
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
 import redis
@@ -15,7 +13,6 @@ import redis
 from robot_agent.control.admittance import AdmittanceConfig
 from robot_agent.control.limits import SafetyLimits
 from robot_agent.runner import SimRunner
-from robot_agent.settings import AgentSettings
 from shared import StreamNames
 from shared.streams import TelemetryBatchEnvelope, decode_entry
 from tests.robot_agent.test_daemon_support import (
@@ -39,19 +36,10 @@ SWEEP = [
 #: What the API's schema would allow per request is 5 N; this is ten times that, as an injected prompt
 #: or a hostile client writing to Redis directly might send.
 HUGE_DELTA_N = 50.0
-#: This test is about the clamp, not the watchdog (tests/robot_agent/test_limits.py has its own tests):
-#: the sim's physics only advances with the control cycles, so a wall-clock stall of a loaded CI machine
-#: moves nothing, and a watchdog generous enough for it keeps the sweep from being cut short.
-LIMITS = SafetyLimits(watchdog_timeout_ms=10_000.0)
-
-
-@pytest.fixture(scope="module")
-def sim_runner(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SimRunner]:
-    base = AgentSettings()
-    runner = SimRunner(base.model_copy(update={"limits": LIMITS, "exam": base.exam.model_copy(
-        update={"output_dir": tmp_path_factory.mktemp("exams")})}))
-    yield runner
-    runner.close()
+#: The shipped limits, the watchdog's included: unpaced, it reads the sim's own clock
+#: (robot_agent.runner.watchdog_clock), so a wall-clock stall of a loaded CI machine, which moves nothing,
+#: no longer cuts the sweep short (this test used to raise the timeout to 10 s for that).
+LIMITS = SafetyLimits()
 
 
 def _samples(r: redis.Redis, names: StreamNames, plan_id: str, step: int) -> list:
