@@ -10,14 +10,15 @@ from __future__ import annotations
 import json
 import threading
 import time
-from collections.abc import Iterator
+import warnings
+from collections.abc import Callable, Iterator
 from uuid import uuid4
 
 import pytest
 import redis
 from fastapi.testclient import TestClient
 
-from robot_agent.daemon.agent import Agent
+from robot_agent.daemon.agent import Agent, reset_robot_latch
 from robot_agent.daemon.config import DaemonConfig
 from robot_agent.runner import SimRunner
 from robot_agent.settings import AgentSettings
@@ -78,6 +79,62 @@ def agent(redis_url: str, prefix: str, tmp_path_factory: pytest.TempPathFactory)
     runner.close()
 
 
+#: How long a plan left running by a test may take to end before the next test starts (s): a few sweeps.
+AGENT_IDLE_TIMEOUT_S = 180.0
+#: Who acknowledges a stop latch that a failed test left behind (the reset is audited under this name).
+FIXTURE_OPERATOR = "pytest fixture (tests/server/test_execution.py)"
+
+
+def _until(pred: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def _agent_state(r: redis.Redis, agent: Agent) -> str:
+    """What robot-1's newest heartbeat says: idle, busy, held or estop."""
+    newest = r.xrevrange(agent.names.heartbeat, count=1)
+    env = decode_entry(newest[0][1]) if newest else None
+    return env.state if isinstance(env, HeartbeatEnvelope) else "unknown"
+
+
+@pytest.fixture(autouse=True)
+def clean_robot(request: pytest.FixtureRequest, agent: Agent, redis_url: str) -> Iterator[None]:
+    """Every test leaves robot-1 idle and unlatched for the next one.
+
+    Why: the agent is shared by the module, and a plan that failed on a protective stop latches the robot
+    until a person acknowledges it; the later tests then got 409 and failed for a reason not their own.
+    The test that failed says why itself (:func:`_assert_completed`); a latch it left is named here in a
+    warning, and acknowledged as a named operator, through the audited reset the CLI uses.
+    """
+    yield
+    r = redis.Redis.from_url(redis_url)
+    try:
+        _until(lambda: _agent_state(r, agent) != "busy", AGENT_IDLE_TIMEOUT_S, "robot-1 to end its plan")
+        latched = r.get(agent.config.estop_key)
+        if latched is None:
+            return
+        reset_robot_latch(agent.config, operator=FIXTURE_OPERATOR, note=f"left by {request.node.nodeid}")
+        warnings.warn(f"{request.node.nodeid} left robot-1 latched ({latched.decode(errors='replace')}); "
+                      "acknowledged by the fixture", stacklevel=1)
+        _until(lambda: not agent.guard.estopped, AGENT_IDLE_TIMEOUT_S, "robot-1 to see its latch cleared")
+    finally:
+        r.close()
+
+
+def _assert_completed(state: dict) -> None:
+    """A session that did not complete fails with each unfinished step's status and reason."""
+    unfinished = [s for s in state["steps"] if s["status"] != "completed"]
+    if state["status"] == "completed" and not unfinished:
+        return
+    why = "; ".join(f"step {s['index']} {s['api']} {s['status']}: {s['detail'] or '(no detail)'}"
+                    + (f" {s['result']}" if s["result"] else "") for s in unfinished)
+    raise AssertionError(f"session {state['session_id']} ended {state['status']} (outcome {state['outcome']}): "
+                         f"{why}")
+
+
 def _wait_final(client: TestClient, session_id: str, timeout: float = 180.0) -> dict:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -94,9 +151,9 @@ def test_execute_runs_a_plan_on_the_robot_and_streams_its_progress(app_client: T
     session = resp.json()
     assert session["robot_id"] == "robot-1" and session["status"] == "queued"
     state = _wait_final(app_client, session["session_id"])
-    assert state["status"] == "completed", state
-    assert [s["status"] for s in state["steps"]] == ["completed"] * len(THYROID)
-    assert state["steps"][3]["result"]["dice"] > 0.8
+    _assert_completed(state)
+    assert len(state["steps"]) == len(THYROID)
+    assert state["steps"][3]["result"]["dice"] > 0.8, state["steps"][3]
     events: list[tuple[str, dict]] = []
     with app_client.stream("GET", session["events_url"]) as stream:
         assert stream.headers["content-type"].startswith("text/event-stream")
@@ -120,14 +177,14 @@ def test_execute_runs_a_plan_on_the_robot_and_streams_its_progress(app_client: T
 def test_plan_with_execute_runs_the_spoken_request_end_to_end(app_client: TestClient, agent: Agent) -> None:
     body = app_client.post("/plan", json={"text": "Scan the patient's thyroid and send the report to endocrinology.",
                                           "execute": True}).json()
-    assert body["valid"] and body["session"] is not None and body["control"] is None
+    assert body["valid"] and body["session"] is not None and body["control"] is None, body
     assert "publish" in body["timings_ms"]
-    state = _wait_final(app_client, body["session"]["session_id"])
-    assert state["status"] == "completed", state
+    _assert_completed(_wait_final(app_client, body["session"]["session_id"]))
     # The same plan can run again by its id (a second session, a fresh idempotency key).
     again = app_client.post("/execute", json={"plan_id": body["plan_id"]})
-    assert again.status_code == 202 and again.json()["idempotency_key"] != body["session"]["idempotency_key"]
-    assert _wait_final(app_client, again.json()["session_id"])["status"] == "completed"
+    assert again.status_code == 202, again.text
+    assert again.json()["idempotency_key"] != body["session"]["idempotency_key"]
+    _assert_completed(_wait_final(app_client, again.json()["session_id"]))
 
 
 def test_a_spoken_stop_goes_to_the_control_stream(app_client: TestClient, redis_url: str, prefix: str) -> None:
@@ -194,8 +251,9 @@ def test_the_audit_stream_traces_a_spoken_request_to_its_outcome(
     before = len(_audit(redis_url, prefix))
     body = app_client.post("/plan", json={"text": "Please scan the thyroid and report to endocrinology.",
                                           "execute": True}).json()
+    assert body.get("session") is not None, body
     session_id = body["session"]["session_id"]
-    assert _wait_final(app_client, session_id)["status"] == "completed"
+    _assert_completed(_wait_final(app_client, session_id))
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline:  # the outcome auditor polls every 0.5 s in the tests
         entries = _audit(redis_url, prefix)[before:]
@@ -256,16 +314,18 @@ def test_a_server_restart_mid_scan_loses_nothing(settings: Settings, services, a
     the outcome is audited exactly once, by whichever server sees it end."""
     app_settings = settings.model_copy(update={"redis_prefix": prefix})
     with TestClient(create_app(app_settings), headers=bearer(OPERATOR_TOKEN)) as first:
-        session = first.post("/execute", json={"plan": _plan(THYROID)}).json()
+        posted = first.post("/execute", json={"plan": _plan(THYROID)})
+        assert posted.status_code == 202, posted.text
+        session = posted.json()
         deadline = time.monotonic() + 60
         while first.get(f"/sessions/{session['session_id']}").json()["status"] == "queued":
             assert time.monotonic() < deadline, "the agent never started the plan"
             time.sleep(0.1)
-        assert first.get(f"/sessions/{session['session_id']}").json()["status"] == "running"
+        started = first.get(f"/sessions/{session['session_id']}").json()
+        assert started["status"] == "running", started
     # The first server is gone mid-scan (its lifespan ended); the agent goes on under its own limits.
     with TestClient(create_app(app_settings), headers=bearer(OPERATOR_TOKEN)) as second:
-        state = _wait_final(second, session["session_id"])
-        assert state["status"] == "completed" and [s["status"] for s in state["steps"]] == ["completed"] * 5
+        _assert_completed(_wait_final(second, session["session_id"]))
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline:
             outcomes = [e for e in _audit(redis_url, prefix)
@@ -276,4 +336,4 @@ def test_a_server_restart_mid_scan_loses_nothing(settings: Settings, services, a
         time.sleep(1.5)  # another poll or two of the auditor: still one entry
         outcomes = [e for e in _audit(redis_url, prefix)
                     if e["kind"] == "outcome" and e["body"]["session_id"] == session["session_id"]]
-        assert len(outcomes) == 1 and outcomes[0]["body"]["status"] == "completed"
+        assert len(outcomes) == 1 and outcomes[0]["body"]["status"] == "completed", outcomes
