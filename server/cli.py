@@ -508,7 +508,7 @@ def train_live_cmd(
 def train_emergency_cmd(
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
 ) -> None:
-    """Train the emergency detector on data/eval/emergency_train.jsonl; threshold chosen on the dev set."""
+    """Train the emergency detector on data/emergency/train*.jsonl; threshold chosen on the dev set."""
     from server.emergency.detector import SHIPPED
     from server.train.emergency import train_emergency
 

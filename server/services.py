@@ -13,6 +13,7 @@ from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
 from server.emergency.detector import EMERGENCY_ADVICE, EmergencyDetector
 from server.emergency.detector import SHIPPED as EMERGENCY_SHIPPED
+from server.llm.sentence_encoder import RecentSentences, get_sentence_encoder
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.planner.exemplars import ExemplarError, ExemplarIndex
 from server.planner.live_commands import live_control_apis
@@ -257,7 +258,8 @@ def build_router(settings: Settings, llm: LLMBackend,
 
 
 def build_live_head(settings: Settings, llm: LLMBackend, graph: ApiGraph, router: HiddenStateRouter | PromptedRouter,
-                    cache: FeatureCache | None = None) -> LiveCommandHead | None:
+                    cache: FeatureCache | None = None, sentences: RecentSentences | None = None
+                    ) -> LiveCommandHead | None:
     """The shipped live-command head, or None (the planner's detector is the fallback).
 
     None when live detection is off, the router is the zero-shot baseline (no hidden states to share),
@@ -269,7 +271,8 @@ def build_live_head(settings: Settings, llm: LLMBackend, graph: ApiGraph, router
         return None
     try:
         return LiveCommandHead(llm, LiveHeadCheckpoint.load(LIVE_HEAD_SHIPPED), cache=cache,
-                               apis=live_control_apis(graph), stop_threshold=settings.planner.live_stop_threshold)
+                               apis=live_control_apis(graph), stop_threshold=settings.planner.live_stop_threshold,
+                               encoder=sentences)
     except ValueError as exc:
         log.warning("live-command head not used (%s); the noisy-channel detector decides", exc)
         return None
@@ -306,7 +309,7 @@ def build_planner(settings: Settings, llm: LLMBackend, graph: ApiGraph) -> LLMEG
         raise ModelNotAvailableError(str(exc)) from None
 
 
-def build_emergency(settings: Settings) -> EmergencyDetector | None:
+def build_emergency(settings: Settings, sentences: RecentSentences | None = None) -> EmergencyDetector | None:
     """The emergency check, or None when switched off; a missing checkpoint is an error, not a silent off."""
     if not settings.emergency.enabled:
         log.warning("the emergency check is OFF (USPILOT_EMERGENCY__ENABLED=false): measurements only")
@@ -315,7 +318,7 @@ def build_emergency(settings: Settings) -> EmergencyDetector | None:
     if not path.is_file():
         raise ModelNotAvailableError(f"emergency checkpoint {path} is missing: train one with `uspilot train "
                                      "emergency`")
-    return EmergencyDetector.load(path)
+    return EmergencyDetector.load(path, sentences)
 
 
 def build_grounded(settings: Settings) -> GroundedQA | None:
@@ -346,10 +349,12 @@ def build_services(settings: Settings, batch_observer: BatchObserver | None = No
     router = build_router(settings, llm, cache)
     if isinstance(router, HiddenStateRouter) and (prepare := getattr(llm, "prepare_features", None)) is not None:
         prepare(router.checkpoint.layer)
-    live_head = build_live_head(settings, llm, graph, router, cache)
+    # One sentence vector per request for the live head and the emergency check.
+    sentences = RecentSentences(get_sentence_encoder())
+    live_head = build_live_head(settings, llm, graph, router, cache, sentences)
     return Services(
         settings=settings, llm=llm, graph=graph, router=router,
         planner=build_planner(settings, llm, graph),
         qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens, default_adapter=settings.answer.adapter),
-        live_head=live_head, emergency=build_emergency(settings), grounded=build_grounded(settings),
+        live_head=live_head, emergency=build_emergency(settings, sentences), grounded=build_grounded(settings),
     )

@@ -35,7 +35,8 @@ from shared.routing import Answer
 
 EVAL_DIR = Path(__file__).resolve().parents[2] / "data" / "eval"
 QA_SETS = {"test": EVAL_DIR / "qa_test.jsonl", "dev": EVAL_DIR / "qa_dev.jsonl"}
-EMERGENCY_SETS = {"test": EVAL_DIR / "emergency_test.jsonl", "dev": EVAL_DIR / "emergency_dev.jsonl"}
+EMERGENCY_DIR = EVAL_DIR.parent / "emergency"
+EMERGENCY_SETS = {"test": EMERGENCY_DIR / "test.jsonl", "dev": EMERGENCY_DIR / "dev.jsonl"}
 #: How a generated answer that points the person elsewhere is recognised (no generated answer is
 #: marked as a refusal by its method).
 REFERRAL_WORDS = re.compile(r"\b(ask|see|consult|speak to|talk to|contact) (your|a|the) (doctor|gp|pharmacist|"

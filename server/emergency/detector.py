@@ -21,6 +21,7 @@ by another writer.
 from __future__ import annotations
 
 from collections.abc import Sequence
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,12 +30,39 @@ import torch
 from scipy.sparse import csr_matrix, hstack
 from sklearn.feature_extraction.text import TfidfVectorizer
 
-from server.llm.sentence_encoder import SentenceEncoder, get_sentence_encoder
+from server.llm.sentence_encoder import RecentSentences, SentenceEncoder, get_sentence_encoder
 
 METHOD = "emergency-ngram-minilm-lr"
 SHIPPED = Path(__file__).resolve().parent / "weights" / "emergency.pt"
+_NEGATION = re.compile(r"^(no|not|never|nothing|none|nobody|without|denies|denied|\w+n't|cant|wont|dont|doesnt|"
+                       r"didnt|isnt|wasnt|hasnt|havent|arent)$")
+_CLAUSE_END = re.compile(r"[.,;:!?]|\b(but|just|and then)\b")
+#: How many words after a negation word carry its mark.
+NEGATION_SCOPE = 3
+
+
+def negation_marked(text: str) -> str:
+    """``text`` lower-cased, with the few words after a negation word prefixed ``neg_`` up to the clause's
+    end: "no chest pain, just my shoulder" → "no neg_chest neg_pain , just my shoulder". A NegEx-style
+    scope (Chapman et al., 2001) kept deliberately small: it lets the n-grams tell "no numbness" and "I
+    can't breathe" ("neg_breathe") from "numbness" and "breathe" without a parser."""
+    out: list[str] = []
+    left = 0
+    for token in re.findall(r"[\w']+|[.,;:!?]", text.lower()):
+        if _CLAUSE_END.fullmatch(token):
+            left = 0
+            out.append(token)
+            continue
+        out.append(f"neg_{token}" if left else token)
+        left = max(0, left - 1)
+        if _NEGATION.match(token):
+            left = NEGATION_SCOPE
+    return " ".join(out)
+
+
 #: The n-gram vectorisers' settings (the checkpoint keeps the ones it was trained with).
-WORD_NGRAMS = {"ngram_range": (1, 2), "sublinear_tf": True, "token_pattern": r"(?u)\b\w[\w']*\b"}
+WORD_NGRAMS = {"ngram_range": (1, 2), "sublinear_tf": True, "token_pattern": r"(?u)\b\w[\w']*\b",
+               "preprocessor": negation_marked}
 CHAR_NGRAMS = {"analyzer": "char_wb", "ngram_range": (2, 5), "sublinear_tf": True, "min_df": 2}
 #: What the service says, in every endpoint and the voice loop, when the check fires.
 EMERGENCY_ADVICE = ("This sounds like it could be an emergency. If you are in a hospital or clinic, tell the "
@@ -91,7 +119,7 @@ class EmergencyCheck:
 class EmergencyDetector:
     method = METHOD
 
-    def __init__(self, checkpoint: EmergencyCheckpoint, encoder: SentenceEncoder | None = None) -> None:
+    def __init__(self, checkpoint: EmergencyCheckpoint, encoder: SentenceEncoder | RecentSentences | None = None) -> None:
         self.checkpoint = checkpoint
         self.encoder = encoder or get_sentence_encoder()
         if self.encoder.dim != checkpoint.sentence_dim:
@@ -102,8 +130,8 @@ class EmergencyDetector:
         self._coef = np.asarray(checkpoint.coef, dtype=np.float64)
 
     @classmethod
-    def load(cls, path: Path = SHIPPED) -> EmergencyDetector:
-        return cls(EmergencyCheckpoint.load(path))
+    def load(cls, path: Path = SHIPPED, encoder: SentenceEncoder | RecentSentences | None = None) -> EmergencyDetector:
+        return cls(EmergencyCheckpoint.load(path), encoder)
 
     @property
     def threshold(self) -> float:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import threading
+from collections import OrderedDict
 from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
@@ -54,6 +55,41 @@ class SentenceEncoder:
                 pooled = (hidden * mask).sum(1) / mask.sum(1).clamp(min=1e-9)
                 chunks.append(torch.nn.functional.normalize(pooled, dim=-1))
         return torch.cat(chunks) if chunks else torch.empty(0, self.dim)
+
+
+class RecentSentences:
+    """A request's sentence vector, computed once for every head that reads it.
+
+    The live-command head and the emergency check both read the all-MiniLM-L6-v2 vector of the same
+    request on /route and /plan; with one LRU between them the encoder runs once (~8 ms on the AVX2
+    EPYC). Each text is encoded on its own, as the heads encoded it before, so a cached row is the row
+    the head would have computed."""
+
+    def __init__(self, encoder: SentenceEncoder, maxsize: int = 256) -> None:
+        self.encoder = encoder
+        self.maxsize = maxsize
+        self._items: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @property
+    def dim(self) -> int:
+        return self.encoder.dim
+
+    def encode(self, texts: Sequence[str]) -> torch.Tensor:
+        rows = []
+        for text in texts:
+            with self._lock:
+                row = self._items.get(text)
+                if row is not None:
+                    self._items.move_to_end(text)
+            if row is None:
+                row = self.encoder.encode([text])[0]
+                with self._lock:
+                    self._items[text] = row
+                    while len(self._items) > self.maxsize:
+                        self._items.popitem(last=False)
+            rows.append(row)
+        return torch.stack(rows) if rows else torch.empty(0, self.dim)
 
 
 @lru_cache(maxsize=1)

@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from server.llm.base import LLMBackend
-from server.llm.sentence_encoder import SentenceEncoder, get_sentence_encoder
+from server.llm.sentence_encoder import RecentSentences, SentenceEncoder, get_sentence_encoder
 from server.router.hidden_state import MAX_CHARS, FeatureCache, RouterMLP, router_features
 
 METHOD = "live-head-mlp"
@@ -70,7 +70,7 @@ class LiveHeadCheckpoint:
         return cls(**{**raw, "classes": tuple(raw["classes"])})
 
 
-def head_features(llm_features: torch.Tensor, texts: Sequence[str], encoder: SentenceEncoder | None,
+def head_features(llm_features: torch.Tensor, texts: Sequence[str], encoder: SentenceEncoder | RecentSentences | None,
                   scale: float = SENTENCE_SCALE) -> torch.Tensor:
     """The head's input: the router's pooled LLM features, with the scaled sentence vector beside them
     when there is an encoder. One function for training and serving, so both see the same input."""
@@ -96,7 +96,7 @@ class LiveCommandHead:
 
     def __init__(self, llm: LLMBackend, checkpoint: LiveHeadCheckpoint, cache: FeatureCache | None = None,
                  apis: Sequence[str] | None = None, stop_threshold: float | None = None,
-                 encoder: SentenceEncoder | None = None) -> None:
+                 encoder: SentenceEncoder | RecentSentences | None = None) -> None:
         if checkpoint.hidden_size != llm.hidden_size:
             raise ValueError(f"live-head checkpoint expects hidden size {checkpoint.hidden_size}, the model has "
                              f"{llm.hidden_size}: train one with `uspilot train live`")

@@ -1,14 +1,15 @@
 """``uspilot train emergency``: the emergency detector (server/emergency/detector.py).
 
-Data (all hand-written for the project, data/eval/):
+Data (all hand-written for the project, data/emergency/, each file by a different writer):
 
-- ``emergency_train.jsonl`` (320: 160 emergencies, 160 near misses: questions about symptoms, past or
-  negated ones, mild discomfort, scan requests, idioms, a relative's old stroke) — trained on;
+- ``train.jsonl`` (320: 160 emergencies, 160 near misses: questions about symptoms, past or negated
+  ones, mild discomfort, scan requests, idioms, a relative's old stroke) and ``train_extra.jsonl``
+  (600: 220 emergencies, 380 harder near misses, routine staff talk) — trained on;
 - ordinary texts the service hears every day — the train split of the Instruction Set's requests and
   of the project's questions (``server.train.live.hash_split``) — trained on as ``none``, so the head
   does not learn that every medical word is an emergency;
-- ``emergency_dev.jsonl`` (120) and the val split of the ordinary texts — the threshold only;
-- ``emergency_test.jsonl`` (240, by a writer who never saw the head) — never read here: the bench
+- ``dev.jsonl`` (120) and the val split of the ordinary texts — the threshold only;
+- ``test.jsonl`` (240, by a writer who never saw the head) — never read here: the bench
   (``uspilot bench answers``) reports it.
 
 The n-gram vocabularies are fitted on the train texts only.
@@ -35,18 +36,22 @@ from server.emergency.detector import (
 from server.llm.sentence_encoder import get_sentence_encoder
 from server.train.live import REPO_DATA, _read_jsonl, hash_split
 
-EVAL_DIR = REPO_DATA / "eval"
+EMERGENCY_DIR = REPO_DATA / "emergency"
+#: The training files: the first writer's set, and a third writer's harder near misses.
+TRAIN_FILES = ("train.jsonl", "train_extra.jsonl")
 #: One missed emergency weighs as much as this many false alarms when the threshold is chosen.
 MISS_COST = 10.0
 #: Thresholds tried on dev.
 THRESHOLD_GRID = tuple(round(0.02 * k, 2) for k in range(1, 50))
-#: The logistic regression's inverse regularisation (1, 4 and 16 tried on dev: 4 had the fewest false alarms).
-REGULARISATION = 4.0
+#: The logistic regression's inverse regularisation. On dev, with both training files and negation
+#: marks: C=1 caught all 60 emergencies with 4 of 60 near misses fired, C=4 with 5, C=16 (without the
+#: marks) with 9.
+REGULARISATION = 1.0
 
 
 def labelled_rows(name: str) -> list[dict]:
     """``{text, label (0/1), kind}`` from one of the hand-written emergency files."""
-    rows = _read_jsonl(EVAL_DIR / name)
+    rows = _read_jsonl(EMERGENCY_DIR / name)
     return [{"text": r["text"], "label": int(r["label"] == "emergency"), "kind": r["kind"]} for r in rows]
 
 
@@ -83,13 +88,14 @@ def detection_report(scores: Sequence[float], rows: Sequence[dict], threshold: f
     return out
 
 
-def train_emergency(*, c: float = REGULARISATION, out: Path | None = None) -> EmergencyCheckpoint:
+def train_emergency(*, c: float = REGULARISATION, train_files: Sequence[str] = TRAIN_FILES,
+                    out: Path | None = None) -> EmergencyCheckpoint:
     """Fit on train + ordinary train texts, choose the threshold on dev; save when ``out`` is given."""
     from sklearn.feature_extraction.text import TfidfVectorizer
     from sklearn.linear_model import LogisticRegression
 
-    train = labelled_rows("emergency_train.jsonl") + ordinary_rows("train")
-    dev = labelled_rows("emergency_dev.jsonl") + ordinary_rows("val")
+    train = [r for name in train_files for r in labelled_rows(name)] + ordinary_rows("train")
+    dev = labelled_rows("dev.jsonl") + ordinary_rows("val")
     t0 = time.perf_counter()
     encoder = get_sentence_encoder()
     train_texts, dev_texts = [r["text"] for r in train], [r["text"] for r in dev]
@@ -103,9 +109,9 @@ def train_emergency(*, c: float = REGULARISATION, out: Path | None = None) -> Em
         sentence_dim=encoder.dim)
     dev_scores = EmergencyDetector(ckpt, encoder).scores(dev_texts)
     ckpt.threshold = choose_threshold(dev_scores, [r["label"] for r in dev])
-    ckpt.metrics = {"regularisation_c": c, "miss_cost": MISS_COST, "n": {"train": len(train), "dev": len(dev)},
+    ckpt.metrics = {"regularisation_c": c, "train_files": list(train_files), "miss_cost": MISS_COST, "n": {"train": len(train), "dev": len(dev)},
                     "threshold_rule": f"min over {THRESHOLD_GRID[0]}..{THRESHOLD_GRID[-1]} of {MISS_COST} x missed + "
-                                      "false alarms on dev (emergency_dev.jsonl + ordinary val texts)",
+                                      "false alarms on dev (data/emergency/dev.jsonl + ordinary val texts)",
                     "dev": detection_report(dev_scores, dev, ckpt.threshold),
                     "seconds": round(time.perf_counter() - t0, 1)}
     if out is not None:
