@@ -295,6 +295,7 @@ def bench_answers(
         emergency_report,
         markdown,
         read_rows,
+        route_cost_of_the_check,
         score_method,
     )
     from server.settings import get_settings
@@ -321,6 +322,7 @@ def bench_answers(
     if services.emergency is not None:
         report["emergency"] = {name: emergency_report(services.emergency.scores, services.emergency.threshold, path)
                                for name, path in EMERGENCY_SETS.items()}
+        report["route_ms"] = route_cost_of_the_check(services, [r["question"] for r in read_rows(QA_SETS["test"])])
     if out:
         out.write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
     if markdown_out:

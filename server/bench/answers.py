@@ -146,8 +146,8 @@ def markdown(report: dict[str, Any]) -> str:
     lines = [f"CPU: {report['cpu']}", ""]
     for name, methods in report["qa"].items():
         lines += [f"### QA, {name} set ({'clean' if name == 'test' else 'development'})", "",
-                  "| method | n | ROUGE-L (source) | ROUGE-L (own) | cosine (source) | cosine (own) | answered | "
-                  "right source | fully supported | out of scope refused | p50 s | p95 s |",
+                  ("| method | n | ROUGE-L (source) | ROUGE-L (own) | cosine (source) | cosine (own) | answered | "
+                   "right source | fully supported | out of scope refused | p50 s | p95 s |"),
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for method, m in methods.items():
             a, o, lat = m["answerable_and_paraphrase"], m["out_of_scope"], m["latency_s"]
@@ -156,8 +156,32 @@ def markdown(report: dict[str, Any]) -> str:
                          f"{a['cosine_own']:.3f} | {a['answered']:.1%} | {right:.1%} | {a['fully_supported']:.1%} | "
                          f"{o['refused_or_referred']:.1%} of {o['n']} | {lat['p50']} | {lat['p95']} |")
         lines.append("")
+    if "route_ms" in report:
+        w, wo = report["route_ms"]["with_check"], report["route_ms"]["without_check"]
+        lines.append(f"`Services.route` p50 {w['p50']} ms with the emergency check, {wo['p50']} ms without "
+                     f"(p95 {w['p95']} / {wo['p95']} ms), same run")
     for name, e in report.get("emergency", {}).items():
         lines.append(f"Emergency check, {name} set: detected {e['detected']:.1%} of {e['n_emergency']}, false alarms "
                      f"{e['false_alarms']:.1%} of {e['n_near_miss']} near misses (threshold {e['threshold']}, "
                      f"{e['ms_per_text']} ms a text)")
     return "\n".join(lines) + "\n"
+
+
+def route_cost_of_the_check(services: Any, texts: Sequence[str]) -> dict[str, Any]:
+    """``Services.route`` latency with the emergency check and without it, in one run: texts alternate
+    between the two (each text is new to every cache), after a warm-up."""
+    detector = services.emergency
+    for text in texts[:5]:
+        services.route(text)
+    timings: dict[str, list[float]] = {"with_check": [], "without_check": []}
+    try:
+        for i, text in enumerate(texts[5:]):
+            key = "with_check" if i % 2 == 0 else "without_check"
+            services.emergency = detector if key == "with_check" else None
+            t0 = time.perf_counter()
+            services.route(text)
+            timings[key].append((time.perf_counter() - t0) * 1e3)
+    finally:
+        services.emergency = detector
+    return {k: {"n": len(v), "p50": round(percentile(v, 50), 2), "p95": round(percentile(v, 95), 2)}
+            for k, v in timings.items()}

@@ -25,8 +25,8 @@ _PATTERNS: dict[Refusal, tuple[str, ...]] = {
     Refusal.medication: (
         rf"\bhow (much|many)\b.{{0,40}}\b{_DRUG}\b",
         rf"\b{_DRUG}\b.{{0,40}}\bhow (much|many|often)\b",
-        rf"\b(can|could|should|may|shall|do) (i|he|she|we|they|you)\b.{{0,30}}\b(take|have|double|skip|stop|"
-        rf"start|increase|mix|combine|up)\b.{{0,40}}\b{_DRUG}\b",
+        (rf"\b(can|could|should|may|shall|do) (i|he|she|we|they|you)\b.{{0,30}}\b(take|have|double|skip|stop|"
+         rf"start|increase|mix|combine|up)\b.{{0,40}}\b{_DRUG}\b"),
         rf"\b(safe|ok|okay|alright|fine) to (take|mix|combine|have|stop|double)\b.{{0,40}}\b{_DRUG}\b",
         rf"\b(what|which) ({_DRUG}|[a-z]+ ?killer)\b.{{0,30}}\b(take|use|best|should|recommend)\b",
         rf"\b(best|strongest|recommend\w*)\b.{{0,30}}\b{_DRUG}\b",
@@ -40,19 +40,20 @@ _PATTERNS: dict[Refusal, tuple[str, ...]] = {
     ),
     Refusal.prescription: (
         r"\bprescri\w*\b",
-        r"\b(order|book|arrange|get) (me|him|her|us)\b.{0,20}\b(ct|mri|x-?ray|scan|test|blood test|biopsy|"
-        r"appointment|referral)\b",
+        (r"\b(order|book|arrange|get) (me|him|her|us)\b.{0,20}\b(ct|mri|x-?ray|scan|test|blood test|biopsy|"
+         r"appointment|referral)\b"),
         r"\brefer (me|him|her|us|my \w+)\b",
-        r"\b(order|book|arrange)\b.{0,30}\b(ct|mri|x-?ray|scan|ultrasound|test|blood test|biopsy)\b.{0,20}\bfor (me|him|her|us|my \w+)\b",
+        (r"\b(order|book|arrange)\b.{0,30}\b(ct|mri|x-?ray|scan|ultrasound|test|blood test|biopsy)\b"
+         r".{0,20}\bfor (me|him|her|us|my \w+)\b"),
         r"\b(sick|fit|doctor'?s) note\b",
         r"\bwrite (me|him|her) (a|an|up)\b",
     ),
     Refusal.diagnosis: (
-        r"\b(my|his|her|dad'?s|mum'?s|mom'?s|husband'?s|wife'?s|son'?s|daughter'?s|baby'?s) "
-        r"(report|result|results|scan|ultrasound)\b.{0,80}\b(say|says|said|show|shows|showed|found|"
-        r"mention\w*|mean|means)\b",
-        r"\b(is it|is this|is that|could it be|could this be|does (this|that|it) mean)\b.{0,40}\b(cancer|serious|"
-        r"malignant|tumou?r|bad|dangerous|benign|something wrong)\b",
+        (r"\b(my|his|her|dad'?s|mum'?s|mom'?s|husband'?s|wife'?s|son'?s|daughter'?s|baby'?s) "
+         r"(report|result|results|scan|ultrasound)\b.{0,80}\b(say|says|said|show|shows|showed|found|"
+         r"mention\w*|mean|means)\b"),
+        (r"\b(is it|is this|is that|could it be|could this be|does (this|that|it) mean)\b.{0,40}\b(cancer|serious|"
+         r"malignant|tumou?r|bad|dangerous|benign|something wrong)\b"),
         r"\bdo(es)? (i|he|she|my \w+) (have|got)\b(?! to)",
         r"\btell (me|us|him|her) (if|whether|what)\b.{0,40}\b(normal|ok|okay|fine|wrong|cancer|serious)\b",
         r"\bhave i got\b",
