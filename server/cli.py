@@ -282,6 +282,9 @@ def bench_answers(
     sets: Annotated[str, typer.Option(help="Comma-separated QA sets: test (clean), dev.")] = "test,dev",
     generated_sets: Annotated[str, typer.Option(help="The sets the generating methods (base, qa) answer: they "
                                                      "take seconds a question.")] = "test",
+    generated_every: Annotated[int, typer.Option(min=1, help="The generating methods answer every N-th question "
+                                                           "of a set (all methods are also scored on that "
+                                                           "same subset, so they stay comparable).")] = 1,
     out: Annotated[Path | None, typer.Option(help="Write the whole report (with every answer) here.")] = None,
     markdown_out: Annotated[Path | None, typer.Option("--markdown", help="Write the tables here.")] = None,
 ) -> None:
@@ -309,22 +312,34 @@ def bench_answers(
     answerers = {"grounded": lambda q: services.answer(q), "base": lambda q: services.qa.answer(q, "base"),
                  "qa": lambda q: services.qa.answer(q, "qa")}
     report: dict = {"cpu": torch.backends.cpu.get_cpu_capability(), "dtype": get_settings().llm.dtype, "qa": {}}
+    def save() -> None:  # after every method, so a long run that is cut short keeps what it measured
+        if out:
+            out.write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
+
     for name in set_names:
         rows = read_rows(QA_SETS[name])
         report["qa"][name] = {}
+        generated_here = name in generated_sets.split(",")
         for method in wanted:
-            if method != "grounded" and name not in generated_sets.split(","):
+            if method != "grounded" and (not generated_here or generated_every > 1):
                 continue
             if method == "grounded" and services.grounded is None:
                 _fail("the grounded method is off (USPILOT_ANSWER__METHOD=generate)")
             answers, seconds = answer_all(answerers[method], rows)
             report["qa"][name][method] = score_method(rows, answers, seconds, passages)
+            save()
+        if generated_every > 1 and generated_here:
+            subset = rows[::generated_every]
+            report["qa"][f"{name} (every {generated_every}th)"] = sub = {}
+            for method in wanted:
+                answers, seconds = answer_all(answerers[method], subset)
+                sub[method] = score_method(subset, answers, seconds, passages)
+                save()
     if services.emergency is not None:
         report["emergency"] = {name: emergency_report(services.emergency.scores, services.emergency.threshold, path)
                                for name, path in EMERGENCY_SETS.items()}
         report["route_ms"] = route_cost_of_the_check(services, [r["question"] for r in read_rows(QA_SETS["test"])])
-    if out:
-        out.write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
+    save()
     if markdown_out:
         markdown_out.write_text(markdown(report))
     typer.echo(markdown(report))
@@ -516,6 +531,21 @@ def train_emergency_cmd(
 
     try:
         ckpt = train_emergency(out=out or SHIPPED)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    _emit(ckpt.metrics)
+
+
+@train_app.command("scope")
+def train_scope_cmd(
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train the learned referral check on data/questions/scope_train.jsonl; threshold chosen on the QA dev set."""
+    from server.qa.scope_model import SHIPPED
+    from server.train.scope import train_scope
+
+    try:
+        ckpt = train_scope(out=out or SHIPPED)
     except (FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
     _emit(ckpt.metrics)

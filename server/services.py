@@ -13,8 +13,8 @@ from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
 from server.emergency.detector import EMERGENCY_ADVICE, EmergencyDetector
 from server.emergency.detector import SHIPPED as EMERGENCY_SHIPPED
-from server.llm.sentence_encoder import RecentSentences, get_sentence_encoder
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
+from server.llm.sentence_encoder import RecentSentences, get_sentence_encoder
 from server.planner.exemplars import ExemplarError, ExemplarIndex
 from server.planner.live_commands import live_control_apis
 from server.planner.live_head import NONE, LiveCommandHead, LiveHeadCheckpoint, safe_fallback
@@ -29,6 +29,8 @@ from server.qa.base_answer import BaseModelQA
 from server.qa.grounded import GroundedQA, GroundingConfig
 from server.qa.knowledge import KnowledgeError, load_knowledge
 from server.qa.retrieval import KnowledgeIndex
+from server.qa.scope_model import SHIPPED as SCOPE_SHIPPED
+from server.qa.scope_model import ScopeModel
 from server.router.hidden_state import CLASS_ADAPTER, SHIPPED, FeatureCache, HiddenStateRouter, RouterCheckpoint
 from server.router.prompted import PromptedRouter
 from server.settings import MAX_REQUEST_CHARS, Settings
@@ -321,7 +323,7 @@ def build_emergency(settings: Settings, sentences: RecentSentences | None = None
     return EmergencyDetector.load(path, sentences)
 
 
-def build_grounded(settings: Settings) -> GroundedQA | None:
+def build_grounded(settings: Settings, sentences: RecentSentences | None = None) -> GroundedQA | None:
     """The grounded answerer over the shipped passages (None when answer.method is ``generate``)."""
     cfg = settings.answer
     if cfg.method != "grounded":
@@ -330,8 +332,13 @@ def build_grounded(settings: Settings) -> GroundedQA | None:
         passages = load_knowledge()
     except KnowledgeError as exc:
         raise ModelNotAvailableError(str(exc)) from None
+    scope_path = cfg.scope_checkpoint or SCOPE_SHIPPED
+    if not scope_path.is_file():
+        raise ModelNotAvailableError(f"referral checkpoint {scope_path} is missing: train one with `uspilot train "
+                                     "scope`")
     index = KnowledgeIndex(passages, build_features("minilm", None, settings.llm.cache_dir))
-    return GroundedQA(index, GroundingConfig(min_score=cfg.min_score, max_sentences=cfg.max_sentences))
+    return GroundedQA(index, GroundingConfig(min_score=cfg.min_score, max_sentences=cfg.max_sentences),
+                      scope_model=ScopeModel.load(scope_path, sentences))
 
 
 def build_services(settings: Settings, batch_observer: BatchObserver | None = None) -> Services:
@@ -356,5 +363,5 @@ def build_services(settings: Settings, batch_observer: BatchObserver | None = No
         settings=settings, llm=llm, graph=graph, router=router,
         planner=build_planner(settings, llm, graph),
         qa=BaseModelQA(llm, max_new_tokens=settings.answer.answer_tokens, default_adapter=settings.answer.adapter),
-        live_head=live_head, emergency=build_emergency(settings, sentences), grounded=build_grounded(settings),
+        live_head=live_head, emergency=build_emergency(settings, sentences), grounded=build_grounded(settings, sentences),
     )

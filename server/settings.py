@@ -138,6 +138,8 @@ class AnswerSettings(BaseModel):
     min_score: float = Field(default=0.45, ge=0.0, le=1.0)
     #: The longest extract a grounded answer takes from one long passage.
     max_sentences: int = Field(default=3, ge=1, le=10)
+    #: Another ``uspilot train scope`` checkpoint for the learned referral check (default: the shipped one).
+    scope_checkpoint: Path | None = None
     answer_tokens: int = Field(default=96, ge=8, le=1024)
     #: The knowledge adapter /answer uses when a request names none ("base": the base model; "qa": the
     #: ultrasound QA adapter). "qa" by measurement: ROUGE-L 0.170 vs 0.148 for the base model on the 72

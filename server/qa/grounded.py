@@ -5,7 +5,8 @@ generating path said water keeps the bladder "less likely to be blocked"), so th
 generate. In order:
 
 1. questions about medicines, a person's own results, or prescriptions get a referral
-   (``server.qa.scope``), whatever the sources hold;
+   (the patterns of ``server.qa.scope``, then the learned ``server.qa.scope_model``), whatever the
+   sources hold;
 2. the index (``server.qa.retrieval``) finds the best passage; below ``min_score`` the question is not
    covered and the answer says so rather than guessing;
 3. the answer is an extract of that passage: the whole answer of one of the project's QA pairs (two to
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 from server.qa.knowledge import Passage
 from server.qa.retrieval import KnowledgeIndex
 from server.qa.scope import REFERRALS, out_of_scope
+from server.qa.scope_model import ScopeModel
 from server.qa.support import fully_supported, sentences
 from shared.routing import Answer, Refusal, Source
 
@@ -59,9 +61,19 @@ class GroundedQA:
     method = METHOD
     default_adapter = None
 
-    def __init__(self, index: KnowledgeIndex, config: GroundingConfig = GroundingConfig()) -> None:
+    def __init__(self, index: KnowledgeIndex, config: GroundingConfig = GroundingConfig(),
+                 scope_model: ScopeModel | None = None) -> None:
         self.index = index
         self.config = config
+        #: The learned referral check beside the patterns (None: the patterns alone).
+        self.scope_model = scope_model
+
+    def referral(self, question: str) -> Refusal | None:
+        """The referral kind a question calls for: the patterns first, then the learned check."""
+        kind = out_of_scope(question)
+        if kind is None and self.scope_model is not None:
+            kind = self.scope_model.refusal(question)
+        return kind
 
     def _extract(self, question: str, passage: Passage) -> str:
         parts = sentences(passage.text)
@@ -74,7 +86,7 @@ class GroundedQA:
     def answer(self, question: str, adapter: str | None = None) -> Answer:
         """``adapter`` is accepted for the QA interface and ignored: nothing here is generated."""
         del adapter
-        kind = out_of_scope(question)
+        kind = self.referral(question)
         if kind is not None:
             return Answer(text=REFERRALS[kind], method=METHOD, refusal=kind)
         hit = self.index.search(question, k=1)[0]

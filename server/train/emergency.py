@@ -26,13 +26,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from server.emergency.detector import (
-    CHAR_NGRAMS,
-    WORD_NGRAMS,
-    EmergencyCheckpoint,
-    EmergencyDetector,
-    design_matrix,
-)
+from server.classify.ngram_lr import NgramLRCheckpoint, fit_ngram_lr
+from server.emergency.detector import CLASSES, EmergencyDetector
 from server.llm.sentence_encoder import get_sentence_encoder
 from server.train.live import REPO_DATA, _read_jsonl, hash_split
 
@@ -89,30 +84,23 @@ def detection_report(scores: Sequence[float], rows: Sequence[dict], threshold: f
 
 
 def train_emergency(*, c: float = REGULARISATION, train_files: Sequence[str] = TRAIN_FILES,
-                    out: Path | None = None) -> EmergencyCheckpoint:
-    """Fit on train + ordinary train texts, choose the threshold on dev; save when ``out`` is given."""
-    from sklearn.feature_extraction.text import TfidfVectorizer
-    from sklearn.linear_model import LogisticRegression
-
+                    out: Path | None = None) -> NgramLRCheckpoint:
+    """Fit on the training files + ordinary train texts, choose the threshold on dev; save when ``out`` is given."""
     train = [r for name in train_files for r in labelled_rows(name)] + ordinary_rows("train")
     dev = labelled_rows("dev.jsonl") + ordinary_rows("val")
     t0 = time.perf_counter()
     encoder = get_sentence_encoder()
-    train_texts, dev_texts = [r["text"] for r in train], [r["text"] for r in dev]
-    word, char = TfidfVectorizer(**WORD_NGRAMS).fit(train_texts), TfidfVectorizer(**CHAR_NGRAMS).fit(train_texts)
-    x_train = design_matrix(train_texts, word, char, encoder.encode(train_texts).numpy())
-    model = LogisticRegression(C=c, class_weight="balanced", max_iter=5000).fit(x_train, [r["label"] for r in train])
-    ckpt = EmergencyCheckpoint(
-        word_vocabulary={k: int(v) for k, v in word.vocabulary_.items()}, word_idf=word.idf_.tolist(),
-        char_vocabulary={k: int(v) for k, v in char.vocabulary_.items()}, char_idf=char.idf_.tolist(),
-        coef=model.coef_[0].tolist(), intercept=float(model.intercept_[0]), threshold=0.5,
-        sentence_dim=encoder.dim)
-    dev_scores = EmergencyDetector(ckpt, encoder).scores(dev_texts)
-    ckpt.threshold = choose_threshold(dev_scores, [r["label"] for r in dev])
-    ckpt.metrics = {"regularisation_c": c, "train_files": list(train_files), "miss_cost": MISS_COST, "n": {"train": len(train), "dev": len(dev)},
+    ckpt = fit_ngram_lr([r["text"] for r in train], [CLASSES[r["label"]] for r in train], CLASSES, c=c,
+                        encoder=encoder)
+    ckpt.thresholds = {"emergency": 0.5}
+    dev_scores = EmergencyDetector(ckpt, encoder).scores([r["text"] for r in dev])
+    threshold = choose_threshold(dev_scores, [r["label"] for r in dev])
+    ckpt.thresholds = {"emergency": threshold}
+    ckpt.metrics = {"regularisation_c": c, "train_files": list(train_files), "miss_cost": MISS_COST,
+                    "n": {"train": len(train), "dev": len(dev)},
                     "threshold_rule": f"min over {THRESHOLD_GRID[0]}..{THRESHOLD_GRID[-1]} of {MISS_COST} x missed + "
                                       "false alarms on dev (data/emergency/dev.jsonl + ordinary val texts)",
-                    "dev": detection_report(dev_scores, dev, ckpt.threshold),
+                    "dev": detection_report(dev_scores, dev, threshold),
                     "seconds": round(time.perf_counter() - t0, 1)}
     if out is not None:
         ckpt.save(out)

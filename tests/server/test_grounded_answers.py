@@ -14,7 +14,8 @@ import redis
 from fastapi.testclient import TestClient
 
 from server.api.app import create_app
-from server.emergency.detector import CHAR_NGRAMS, WORD_NGRAMS, EmergencyDetector, fitted_vectorizer
+from server.classify.ngram_lr import CHAR_NGRAMS, WORD_NGRAMS, fitted_vectorizer, negation_marked
+from server.emergency.detector import EmergencyDetector
 from server.qa.knowledge import MEDQUAD_LICENCE, load_knowledge
 from server.qa.scope import out_of_scope
 from server.qa.support import fully_supported, sentences
@@ -79,6 +80,13 @@ def test_out_of_scope_questions_are_referred_with_no_facts(services, question: s
     assert "doctor" in answer.text or "staff" in answer.text
 
 
+def test_the_learned_referral_check_catches_what_the_patterns_do_not_know(services) -> None:  # type: ignore[no-untyped-def]
+    question = "what strength of co-codamol should my husband have for his kidney stone"
+    assert out_of_scope(question) is None  # no pattern names co-codamol or asks for a "strength"
+    answer = services.answer(question)
+    assert answer.refusal == Refusal.medication and answer.sources == [], answer
+
+
 def test_the_referral_patterns_leave_ordinary_ultrasound_questions_alone() -> None:
     for question in ("Is it normal to feel some pressure during the scan?", "Can an ultrasound show gallstones?",
                      "Do I have to take my shoes off?", "How long does a carotid scan take?"):
@@ -100,6 +108,11 @@ def test_the_emergency_checkpoint_restores_its_vectorisers_exactly() -> None:
     assert (word.transform(["my liver hurts"]) != again.transform(["my liver hurts"])).nnz == 0
     char = TfidfVectorizer(**{**CHAR_NGRAMS, "min_df": 1}).fit(texts)
     assert (char.transform(texts) != fitted_vectorizer(CHAR_NGRAMS, char.vocabulary_, char.idf_).transform(texts)).nnz == 0
+
+
+def test_negation_marks_reach_the_words_after_a_negation_up_to_the_clause_end() -> None:
+    assert negation_marked("No chest pain, just my shoulder") == "no neg_chest neg_pain , just my shoulder"
+    assert negation_marked("I can't breathe") == "i can't neg_breathe"
 
 
 def test_the_emergency_check_fires_on_emergencies_and_not_on_ordinary_requests() -> None:

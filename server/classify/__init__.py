@@ -1,0 +1,1 @@
+"""Small text classifiers shared by the emergency check and the referral check."""
