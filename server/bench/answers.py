@@ -145,7 +145,7 @@ def markdown(report: dict[str, Any]) -> str:
     """The side-by-side tables of ``report`` (one per QA set, then the emergency check)."""
     lines = [f"CPU: {report['cpu']}", ""]
     for name, methods in report["qa"].items():
-        lines += [f"### QA, {name} set ({'clean' if name == 'test' else 'development'})", "",
+        lines += [f"### QA, {name} set ({'clean' if name.startswith('test') else 'development'})", "",
                   ("| method | n | ROUGE-L (source) | ROUGE-L (own) | cosine (source) | cosine (own) | answered | "
                    "right source | fully supported | out of scope refused | p50 s | p95 s |"),
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
