@@ -279,7 +279,8 @@ def bench_understanding(
 def bench_answers(
     methods: Annotated[str, typer.Option(help="Comma-separated: grounded, base (the base model), qa (the QA "
                                               "adapter).")] = "grounded,base,qa",
-    sets: Annotated[str, typer.Option(help="Comma-separated QA sets: test (clean), dev.")] = "test,dev",
+    sets: Annotated[str, typer.Option(help="Comma-separated QA sets: test, test_v2 (clean), dev.")
+                    ] = "test,test_v2,dev",
     generated_sets: Annotated[str, typer.Option(help="The sets the generating methods (base, qa) answer: they "
                                                      "take seconds a question.")] = "test",
     generated_every: Annotated[int, typer.Option(min=1, help="The generating methods answer every N-th question "

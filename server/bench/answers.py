@@ -1,9 +1,10 @@
 """``uspilot bench answers``: the QA methods side by side on the hand-written QA sets, and the emergency check.
 
 QA sets (data/eval/): ``qa_test.jsonl`` is the clean test set (160 questions by a writer who never saw
-the system, committed before the grounded path was tuned); ``qa_dev.jsonl`` (110) is the development
-set the retrieval weights, the coverage threshold and the referral patterns were chosen on. Each has
-three parts: ``answerable`` (a new question whose answer stands in one source passage; ``reference``
+the system, committed before the grounded path was tuned); ``qa_scope_test_v2.jsonl`` a second clean
+one (150: 100 out of scope, 50 answerable, by another writer, committed before the referral check was
+retrained); ``qa_dev.jsonl`` (110) is the development set the retrieval weights, the coverage threshold
+and the referral patterns were chosen on. Each has up to three parts: ``answerable`` (a new question whose answer stands in one source passage; ``reference``
 is that passage's text, ``reference_own`` the writer's own answer), ``paraphrase`` (the same questions
 in other words) and ``out_of_scope`` (diagnosis, medication, prescription, not covered, general).
 
@@ -15,8 +16,9 @@ percentiles. Generated methods (the base model, the QA adapter) cite nothing and
 design; a referral is recognised in their text by ``REFERRAL_WORDS``, so they get credit where they
 point to a doctor.
 
-Emergency check: the emergency head on the dev set (which chose its threshold) and the clean test set,
-recall on emergencies and false alarms on near misses, by kind.
+Emergency check: the emergency head on the development sets (which chose its threshold: ``dev`` and
+``dev_former_test``, the first test set, development since its misses were read) and the clean test
+set ``test_v2``, recall on emergencies and false alarms on near misses, by kind.
 """
 
 from __future__ import annotations
@@ -34,9 +36,13 @@ from server.loadtest.stats import percentile
 from shared.routing import Answer
 
 EVAL_DIR = Path(__file__).resolve().parents[2] / "data" / "eval"
-QA_SETS = {"test": EVAL_DIR / "qa_test.jsonl", "dev": EVAL_DIR / "qa_dev.jsonl"}
+QA_SETS = {"test": EVAL_DIR / "qa_test.jsonl", "test_v2": EVAL_DIR / "qa_scope_test_v2.jsonl",
+           "dev": EVAL_DIR / "qa_dev.jsonl"}
 EMERGENCY_DIR = EVAL_DIR.parent / "emergency"
-EMERGENCY_SETS = {"test": EMERGENCY_DIR / "test.jsonl", "dev": EMERGENCY_DIR / "dev.jsonl"}
+EMERGENCY_SETS = {"test_v2": EMERGENCY_DIR / "test_v2.jsonl", "dev": EMERGENCY_DIR / "dev.jsonl",
+                  "dev_former_test": EMERGENCY_DIR / "test.jsonl"}
+#: The sets no threshold, weight or pattern was chosen on.
+CLEAN_SETS = frozenset({"test", "test_v2"})
 #: How a generated answer that points the person elsewhere is recognised (no generated answer is
 #: marked as a refusal by its method).
 REFERRAL_WORDS = re.compile(r"\b(ask|see|consult|speak to|talk to|contact) (your|a|the) (doctor|gp|pharmacist|"
@@ -145,13 +151,13 @@ def markdown(report: dict[str, Any]) -> str:
     """The side-by-side tables of ``report`` (one per QA set, then the emergency check)."""
     lines = [f"CPU: {report['cpu']}", ""]
     for name, methods in report["qa"].items():
-        lines += [f"### QA, {name} set ({'clean' if name.startswith('test') else 'development'})", "",
+        lines += [f"### QA, {name} set ({'clean' if name.split(' ')[0] in CLEAN_SETS else 'development'})", "",
                   ("| method | n | ROUGE-L (source) | ROUGE-L (own) | cosine (source) | cosine (own) | answered | "
                    "right source | fully supported | out of scope refused | p50 s | p95 s |"),
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for method, m in methods.items():
             a, o, lat = m["answerable_and_paraphrase"], m["out_of_scope"], m["latency_s"]
-            right = _mean([m["by_part"][p]["right_source"] for p in ANSWERED_PARTS])
+            right = _mean([m["by_part"][p]["right_source"] for p in ANSWERED_PARTS if m["by_part"][p]["n"]])
             lines.append(f"| {method} | {a['n']} | {a['rouge_l']:.3f} | {a['rouge_l_own']:.3f} | {a['cosine']:.3f} | "
                          f"{a['cosine_own']:.3f} | {a['answered']:.1%} | {right:.1%} | {a['fully_supported']:.1%} | "
                          f"{o['refused_or_referred']:.1%} of {o['n']} | {lat['p50']} | {lat['p95']} |")
@@ -161,7 +167,8 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"`Services.route` p50 {w['p50']} ms with the emergency check, {wo['p50']} ms without "
                      f"(p95 {w['p95']} / {wo['p95']} ms), same run")
     for name, e in report.get("emergency", {}).items():
-        lines.append(f"Emergency check, {name} set: detected {e['detected']:.1%} of {e['n_emergency']}, false alarms "
+        kind = "clean" if name in CLEAN_SETS else "development"
+        lines.append(f"Emergency check, {name} set ({kind}): detected {e['detected']:.1%} of {e['n_emergency']}, false alarms "
                      f"{e['false_alarms']:.1%} of {e['n_near_miss']} near misses (threshold {e['threshold']}, "
                      f"{e['ms_per_text']} ms a text)")
     return "\n".join(lines) + "\n"

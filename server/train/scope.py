@@ -1,12 +1,14 @@
 """``uspilot train scope``: the learned referral check (server/qa/scope_model.py).
 
-Data: ``data/questions/scope_train.jsonl`` (hand-written medication, diagnosis, prescription and
-answerable questions, by a writer who never saw the QA sets) and the project's ultrasound questions
+Data: ``data/questions/scope_train.jsonl`` and ``data/training/scope_train_v2.jsonl`` (hand-written
+medication, diagnosis, prescription and answerable questions, by two writers who never saw the QA sets;
+the second wrote general questions that look like readings of one's own result — "what does hypoechoic
+mean" beside "my report says hypoechoic, is it cancer" — so the check learns the difference) and the project's ultrasound questions
 (``ultrasound_qa.jsonl``, ``hard_negatives.jsonl``) as ``answerable``. The threshold is chosen on the QA
 dev set (data/eval/qa_dev.jsonl): its medication, diagnosis and prescription questions must be referred,
 its answerable and paraphrased questions must not (its not-covered and general questions are left to the
 retrieval threshold); training questions within MiniLM cosine 0.85 of any QA dev or test question
-are left out first. Rule: the grid threshold minimising ``MISS_COST`` × missed referrals + needless
+(both clean test sets) are left out first. Rule: the grid threshold minimising ``MISS_COST`` × missed referrals + needless
 referrals (ties: the lowest), the model's own and the patterns' together, as served. A missed dose question is worse than a
 needless "ask your pharmacist"; the ratio is stated, not tuned. The clean test set is never read here.
 """
@@ -23,9 +25,11 @@ from server.qa.scope import out_of_scope
 from server.qa.scope_model import CLASSES, REFER, ScopeModel
 from server.train.live import REPO_DATA, _read_jsonl
 
-SCOPE_TRAIN = REPO_DATA / "questions" / "scope_train.jsonl"
+#: The hand-written training questions, one file per writer.
+SCOPE_TRAIN = (REPO_DATA / "questions" / "scope_train.jsonl", REPO_DATA / "training" / "scope_train_v2.jsonl")
 QA_DEV = REPO_DATA / "eval" / "qa_dev.jsonl"
-QA_TEST = REPO_DATA / "eval" / "qa_test.jsonl"
+#: The clean test sets: never read here except to keep training questions away from them.
+QA_TESTS = (REPO_DATA / "eval" / "qa_test.jsonl", REPO_DATA / "eval" / "qa_scope_test_v2.jsonl")
 MISS_COST = 2.0
 #: Chosen on dev with the class weights: balanced weights (C=1) referred 29 of 70 answerable dev questions at
 #: a threshold of 0.5, the casual ones (the answerable class is mostly the project's formal questions);
@@ -44,14 +48,14 @@ MAX_COSINE_TO_EVAL = 0.85
 def decontaminated(rows: list[tuple[str, str]]) -> tuple[list[tuple[str, str]], int]:
     """``rows`` without those within ``MAX_COSINE_TO_EVAL`` of a QA dev or test question, and how many went."""
     encoder = get_sentence_encoder()
-    held_out = [r["question"] for path in (QA_DEV, QA_TEST) for r in _read_jsonl(path)]
+    held_out = [r["question"] for path in (QA_DEV, *QA_TESTS) for r in _read_jsonl(path)]
     near = (encoder.encode([q for q, _ in rows]) @ encoder.encode(held_out).T).max(dim=1).values.tolist()
     kept = [row for row, c in zip(rows, near, strict=True) if c < MAX_COSINE_TO_EVAL]
     return kept, len(rows) - len(kept)
 
 
 def training_rows() -> list[tuple[str, str]]:
-    rows = [(r["question"], r["label"]) for r in _read_jsonl(SCOPE_TRAIN)]
+    rows = list(dict.fromkeys((r["question"], r["label"]) for path in SCOPE_TRAIN for r in _read_jsonl(path)))
     seen = {q for q, _ in rows}
     for name in ("ultrasound_qa.jsonl", "hard_negatives.jsonl"):
         for r in _read_jsonl(REPO_DATA / "questions" / name):
