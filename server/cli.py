@@ -526,7 +526,7 @@ def train_live_cmd(
 def train_emergency_cmd(
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
 ) -> None:
-    """Train the emergency detector on data/emergency/train*.jsonl; threshold chosen on the dev set."""
+    """Train the emergency detector on data/emergency/train*.jsonl; threshold chosen on the development files."""
     from server.emergency.detector import SHIPPED
     from server.train.emergency import train_emergency
 
@@ -541,7 +541,7 @@ def train_emergency_cmd(
 def train_scope_cmd(
     out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
 ) -> None:
-    """Train the learned referral check on data/questions/scope_train.jsonl; threshold chosen on the QA dev set."""
+    """Train the learned referral check on data/questions/scope_train*.jsonl; threshold chosen on the QA dev set."""
     from server.qa.scope_model import SHIPPED
     from server.train.scope import train_scope
 

@@ -1,6 +1,6 @@
 """``uspilot train scope``: the learned referral check (server/qa/scope_model.py).
 
-Data: ``data/questions/scope_train.jsonl`` and ``data/training/scope_train_v2.jsonl`` (hand-written
+Data: ``data/questions/scope_train.jsonl`` and ``data/questions/scope_train_v2.jsonl`` (hand-written
 medication, diagnosis, prescription and answerable questions, by two writers who never saw the QA sets;
 the second wrote general questions that look like readings of one's own result — "what does hypoechoic
 mean" beside "my report says hypoechoic, is it cancer" — so the check learns the difference) and the project's ultrasound questions
@@ -26,7 +26,7 @@ from server.qa.scope_model import CLASSES, REFER, ScopeModel
 from server.train.live import REPO_DATA, _read_jsonl
 
 #: The hand-written training questions, one file per writer.
-SCOPE_TRAIN = (REPO_DATA / "questions" / "scope_train.jsonl", REPO_DATA / "training" / "scope_train_v2.jsonl")
+SCOPE_TRAIN = (REPO_DATA / "questions" / "scope_train.jsonl", REPO_DATA / "questions" / "scope_train_v2.jsonl")
 QA_DEV = REPO_DATA / "eval" / "qa_dev.jsonl"
 #: The clean test sets: never read here except to keep training questions away from them.
 QA_TESTS = (REPO_DATA / "eval" / "qa_test.jsonl", REPO_DATA / "eval" / "qa_scope_test_v2.jsonl")
