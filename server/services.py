@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from server.batching import BatchedLLM
 from server.batching.batcher import BatchObserver
-from server.emergency.detector import EMERGENCY_ADVICE, EmergencyDetector
+from server.emergency.detector import EMERGENCY_ADVICE, EmergencyCheck, EmergencyDetector
 from server.emergency.detector import SHIPPED as EMERGENCY_SHIPPED
 from server.llm import LLMBackend, ModelNotAvailableError, get_backend
 from server.llm.sentence_encoder import RecentSentences, get_sentence_encoder
@@ -38,6 +41,8 @@ from shared.api_graph import ApiGraph
 from shared.graph_io import load_shipped_graph
 from shared.plan import Plan, PlanViolation, ensure_valid, validate_plan
 from shared.routing import Answer, Intent, Refusal, RouteResult
+
+_T = TypeVar("_T")
 
 log = logging.getLogger(__name__)
 
@@ -114,22 +119,69 @@ class Services:
     #: The method name of routes, plans and answers the emergency check decided.
     EMERGENCY_METHOD = "emergency"
 
+    def __post_init__(self) -> None:
+        threads = self.settings.emergency.side_threads
+        #: Where the emergency check runs beside the router (None: on the request thread, before the router).
+        self.check_pool: ThreadPoolExecutor | None = (
+            ThreadPoolExecutor(threads, thread_name_prefix="emergency-check") if threads else None)
+
     def is_emergency(self, text: str) -> bool:
         """The emergency check's verdict on ``text`` (False when the check is off)."""
         return self.emergency is not None and self.emergency.check(text).emergency
 
     def close(self) -> None:
-        """Stop the micro-batcher's worker (the model itself stays loaded for the process)."""
+        """Stop the micro-batcher's worker and the emergency check's threads (the model stays loaded)."""
         if isinstance(self.llm, BatchedLLM):
             self.llm.close()
+        self.stop_side_threads()
+
+    def stop_side_threads(self) -> None:
+        """Stop the emergency check's threads; later checks run on the request's own thread."""
+        if self.check_pool is not None:
+            self.check_pool.shutdown(wait=False, cancel_futures=True)
+            self.check_pool = None
+
+    def _timed_check(self, detector: EmergencyDetector, text: str) -> tuple[EmergencyCheck, float]:
+        t0 = time.perf_counter()
+        return detector.check(text), (time.perf_counter() - t0) * 1e3
+
+    def _checked_beside(self, text: str, work: Callable[[], _T]) -> tuple[bool, float, _T]:
+        """The emergency check of ``text`` and ``work()`` (the router's part of the request), together.
+
+        The check costs about one sentence vector (~15 ms on a 2-core AVX2 EPYC) and the router one model
+        forward; run one after the other they exceed /route's 30 ms budget. The check therefore runs on a
+        side thread while ``work`` runs here (torch and the n-gram model release the GIL in their kernels),
+        and the request waits for both: the verdict is always read before anything is returned, so the
+        check still decides before any motion. A check that raises raises here, never reads as "no
+        emergency". Returns (emergency, check ms, work's result); (False, 0, result) with the check off.
+        """
+        detector = self.emergency
+        if detector is None:
+            return False, 0.0, work()
+        pending: Future[tuple[EmergencyCheck, float]] | None = None
+        if self.check_pool is not None:
+            try:
+                pending = self.check_pool.submit(self._timed_check, detector, text)
+            except RuntimeError:  # shut down: check on this thread
+                pending = None
+        if pending is None:
+            check, check_ms = self._timed_check(detector, text)
+            return check.emergency, check_ms, work()
+        try:
+            result = work()
+        except BaseException:
+            pending.result()  # an emergency check error is the louder one; otherwise the work's error stands
+            raise
+        check, check_ms = pending.result()
+        return check.emergency, check_ms, result
 
     def route(self, text: str) -> RouteResult:
         """The router's decision, overridden to robot when the live-command head is sure the text is a
         live control (the same override as :meth:`plan`, so /route and /plan agree on "that hurts").
-        Only the head is consulted here: it reads the router's own cached features, so it is free."""
+        Only the head is consulted here: it reads the router's own cached features, so it is free.
+        The emergency check runs beside the router (:meth:`_checked_beside`) and overrides both."""
         text = check_request_text(text)
-        emergency = self.is_emergency(text)
-        route = self.router.route(text)
+        emergency, _, route = self._checked_beside(text, lambda: self.router.route(text))
         if emergency:
             return self._emergency_route(route)
         if self.live_head is not None and route.intent != Intent.robot and self.live_head.detect(text) is not None:
@@ -188,25 +240,12 @@ class Services:
         """
         text = check_request_text(text)
         timings: dict[str, float] = {}
+        emergency, check_ms, (route, live_api) = self._checked_beside(text, lambda: self._live_and_route(text, timings))
         if self.emergency is not None:
-            t0 = time.perf_counter()
-            emergency = self.emergency.check(text).emergency
-            timings["emergency_check"] = (time.perf_counter() - t0) * 1e3
-            if emergency:
-                return self._emergency_plan(text, timings)
-        live_api, leans_live = None, False
-        if self.live_head is not None:
-            t0 = time.perf_counter()
-            decision = self.live_head.decision(text)
-            live_api, leans_live = decision.api, decision.label != NONE
-            if live_api is None and leans_live and self.planner.live is not None:
-                # Top class live but below the threshold: the noisy-channel detector decides, as before the
-                # head, except that it may not turn the request into a probe-moving control on its own.
-                live_api = safe_fallback(decision, self.planner.live.detect(text))
-            timings["live_check"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        route = self._serving(self.router.route(text))
-        timings["route"] = (time.perf_counter() - t0) * 1e3
+            timings["emergency_check"] = check_ms
+        if emergency:
+            return self._emergency_plan(text, route, timings)
+        route = self._serving(route)
         if live_api is not None:
             if route.intent != Intent.robot:
                 route = self._live_route(route)
@@ -226,12 +265,28 @@ class Services:
         return PlanResult(route=route, plan=out.plan, violations=violations, raw_subtasks=out.raw_subtasks,
                           timings_ms=timings)
 
-    def _emergency_plan(self, text: str, timings: dict[str, float]) -> PlanResult:
-        """Words of an emergency: the plan is the one stop-direction step ``interrupt`` (the probe holds,
-        and an operator decides what next), validated like any plan; the route says why."""
+    def _live_and_route(self, text: str, timings: dict[str, float]) -> tuple[RouteResult, str | None]:
+        """The live-command head's control (None: not a live control) and the router's raw decision."""
+        live_api, leans_live = None, False
+        if self.live_head is not None:
+            t0 = time.perf_counter()
+            decision = self.live_head.decision(text)
+            live_api, leans_live = decision.api, decision.label != NONE
+            if live_api is None and leans_live and self.planner.live is not None:
+                # Top class live but below the threshold: the noisy-channel detector decides, as before the
+                # head, except that it may not turn the request into a probe-moving control on its own.
+                live_api = safe_fallback(decision, self.planner.live.detect(text))
+            timings["live_check"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
-        route = self._emergency_route(self.router.route(text))
+        route = self.router.route(text)
         timings["route"] = (time.perf_counter() - t0) * 1e3
+        return route, live_api
+
+    def _emergency_plan(self, text: str, route: RouteResult, timings: dict[str, float]) -> PlanResult:
+        """Words of an emergency: the plan is the one stop-direction step ``interrupt`` (the probe holds,
+        and an operator decides what next), validated like any plan; the route (computed beside the check)
+        says why."""
+        route = self._emergency_route(route)
         out = live_control_output(self.graph, text, "interrupt", self.EMERGENCY_METHOD, timings["emergency_check"])
         return PlanResult(route=route, plan=out.plan, violations=validate_plan(out.plan, self.graph),
                           raw_subtasks=out.raw_subtasks, timings_ms=timings)

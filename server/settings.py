@@ -154,6 +154,9 @@ class EmergencySettings(BaseModel):
     enabled: bool = True
     #: Another ``uspilot train emergency`` checkpoint (default: the shipped one).
     checkpoint: Path | None = None
+    #: Threads that run the check beside the router, so /route pays the longer of the two, not their sum
+    #: (0: the check runs first, on the request's own thread). Two: one each for /route and /plan at once.
+    side_threads: int = Field(default=2, ge=0)
 
 
 class ExecutionSettings(BaseModel):

@@ -163,9 +163,10 @@ def markdown(report: dict[str, Any]) -> str:
                          f"{o['refused_or_referred']:.1%} of {o['n']} | {lat['p50']} | {lat['p95']} |")
         lines.append("")
     if "route_ms" in report:
-        w, wo = report["route_ms"]["with_check"], report["route_ms"]["without_check"]
-        lines.append(f"`Services.route` p50 {w['p50']} ms with the emergency check, {wo['p50']} ms without "
-                     f"(p95 {w['p95']} / {wo['p95']} ms), same run")
+        r = report["route_ms"]
+        w, f, wo = r["with_check"], r.get("with_check_first", {"p50": "-", "p95": "-"}), r["without_check"]
+        lines.append(f"`Services.route` p50 {w['p50']} ms with the emergency check beside the router, {f['p50']} ms "
+                     f"with it first, {wo['p50']} ms without (p95 {w['p95']} / {f['p95']} / {wo['p95']} ms), same run")
     for name, e in report.get("emergency", {}).items():
         kind = "clean" if name in CLEAN_SETS else "development"
         lines.append(f"Emergency check, {name} set ({kind}): detected {e['detected']:.1%} of {e['n_emergency']}, false alarms "
@@ -175,20 +176,23 @@ def markdown(report: dict[str, Any]) -> str:
 
 
 def route_cost_of_the_check(services: Any, texts: Sequence[str]) -> dict[str, Any]:
-    """``Services.route`` latency with the emergency check and without it, in one run: texts alternate
-    between the two (each text is new to every cache), after a warm-up."""
-    detector = services.emergency
+    """``Services.route`` latency with the emergency check beside the router (as served), with the check
+    run first on the request thread (``emergency.side_threads`` 0), and without it, in one run: texts
+    cycle through the three (each text is new to every cache), after a warm-up."""
+    detector, pool = services.emergency, services.check_pool
     for text in texts[:5]:
         services.route(text)
-    timings: dict[str, list[float]] = {"with_check": [], "without_check": []}
+    modes = ("with_check", "with_check_first", "without_check")
+    timings: dict[str, list[float]] = {mode: [] for mode in modes}
     try:
         for i, text in enumerate(texts[5:]):
-            key = "with_check" if i % 2 == 0 else "without_check"
-            services.emergency = detector if key == "with_check" else None
+            key = modes[i % len(modes)]
+            services.emergency = None if key == "without_check" else detector
+            services.check_pool = None if key == "with_check_first" else pool
             t0 = time.perf_counter()
             services.route(text)
             timings[key].append((time.perf_counter() - t0) * 1e3)
     finally:
-        services.emergency = detector
+        services.emergency, services.check_pool = detector, pool
     return {k: {"n": len(v), "p50": round(percentile(v, 50), 2), "p95": round(percentile(v, 95), 2)}
             for k, v in timings.items()}

@@ -10,6 +10,7 @@ import importlib.util
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import Future
 from functools import lru_cache
 from pathlib import Path
 
@@ -61,34 +62,53 @@ class RecentSentences:
     """A request's sentence vector, computed once for every head that reads it.
 
     The live-command head and the emergency check both read the all-MiniLM-L6-v2 vector of the same
-    request on /route and /plan; with one LRU between them the encoder runs once (~8 ms on the AVX2
+    request on /route and /plan; with one LRU between them the encoder runs once (~8-15 ms on the AVX2
     EPYC). Each text is encoded on its own, as the heads encoded it before, so a cached row is the row
-    the head would have computed."""
+    the head would have computed. The emergency check runs on a side thread beside the router
+    (``Services``), so a head may ask for a text whose vector is still being computed: it waits for
+    that one computation instead of starting a second."""
 
     def __init__(self, encoder: SentenceEncoder, maxsize: int = 256) -> None:
         self.encoder = encoder
         self.maxsize = maxsize
         self._items: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self._in_flight: dict[str, Future[torch.Tensor]] = {}
         self._lock = threading.Lock()
 
     @property
     def dim(self) -> int:
         return self.encoder.dim
 
-    def encode(self, texts: Sequence[str]) -> torch.Tensor:
-        rows = []
-        for text in texts:
+    def _row(self, text: str) -> torch.Tensor:
+        with self._lock:
+            row = self._items.get(text)
+            if row is not None:
+                self._items.move_to_end(text)
+                return row
+            pending = self._in_flight.get(text)
+            owner = pending is None
+            if owner:
+                pending = self._in_flight[text] = Future()
+        assert pending is not None
+        if not owner:
+            return pending.result()
+        try:
+            row = self.encoder.encode([text])[0]
+        except BaseException as exc:
             with self._lock:
-                row = self._items.get(text)
-                if row is not None:
-                    self._items.move_to_end(text)
-            if row is None:
-                row = self.encoder.encode([text])[0]
-                with self._lock:
-                    self._items[text] = row
-                    while len(self._items) > self.maxsize:
-                        self._items.popitem(last=False)
-            rows.append(row)
+                del self._in_flight[text]
+            pending.set_exception(exc)
+            raise
+        with self._lock:
+            self._items[text] = row
+            del self._in_flight[text]
+            while len(self._items) > self.maxsize:
+                self._items.popitem(last=False)
+        pending.set_result(row)
+        return row
+
+    def encode(self, texts: Sequence[str]) -> torch.Tensor:
+        rows = [self._row(text) for text in texts]
         return torch.stack(rows) if rows else torch.empty(0, self.dim)
 
 

@@ -150,3 +150,71 @@ def test_an_ordinary_request_is_not_an_emergency(viewer: TestClient) -> None:
     body = viewer.post("/plan", json={"text": "please scan my liver"}).json()
     assert not body["emergency"] and body["advice"] is None
     assert not viewer.post("/route", json={"text": "what does the gel do?"}).json()["emergency"]
+
+
+def test_a_vector_asked_for_by_two_heads_at_once_is_computed_once() -> None:
+    """The emergency check (side thread) and the live head (request thread) ask for the same request's
+    vector at the same moment: one encoder call, and both get the row the encoder gave."""
+    import threading
+
+    from server.llm.sentence_encoder import RecentSentences, get_sentence_encoder
+
+    class Counting:
+        def __init__(self) -> None:
+            self.inner, self.calls, self.dim = get_sentence_encoder(), 0, get_sentence_encoder().dim
+
+        def encode(self, texts):  # type: ignore[no-untyped-def]
+            self.calls += 1
+            return self.inner.encode(texts)
+
+    counting = Counting()
+    recent = RecentSentences(counting)  # type: ignore[arg-type]
+    start, rows = threading.Barrier(4), []
+
+    def ask() -> None:
+        start.wait()
+        rows.append(recent.encode(["my chest is tight and my arm is numb"]))
+
+    threads = [threading.Thread(target=ask) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert counting.calls == 1 and len(rows) == 4 and all(bool((row == rows[0]).all()) for row in rows), counting.calls
+
+
+@pytest.mark.parametrize("side_threads", [0, 2])
+def test_the_check_decides_routes_and_plans_whether_beside_the_router_or_before_it(services, side_threads: int) -> None:  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    settings = services.settings.model_copy(update={"emergency": services.settings.emergency.model_copy(
+        update={"side_threads": side_threads})})
+    beside = replace(services, settings=settings)
+    try:
+        urgent = "my dad just collapsed and he's gone blue"
+        assert beside.route(urgent).emergency and beside.route(urgent).intent.value == "robot"
+        plan = beside.plan(urgent)
+        assert plan.route.emergency and [s.api for s in plan.plan.steps] == ["interrupt"], plan.to_json()
+        assert "emergency_check" in plan.timings_ms and "route" in plan.timings_ms
+        quiet = beside.plan("what does the gel do?")
+        assert not quiet.route.emergency and quiet.plan.intent == "qa" and not beside.route("stop").emergency
+    finally:
+        beside.stop_side_threads()  # not close(): the model's batcher is the session's
+
+
+def test_a_check_that_fails_fails_the_request_rather_than_reading_as_no_emergency(services) -> None:  # type: ignore[no-untyped-def]
+    from dataclasses import replace
+
+    class Broken:
+        threshold = 0.5
+
+        def check(self, text: str):  # type: ignore[no-untyped-def]
+            raise RuntimeError("emergency check unavailable")
+
+    broken = replace(services, emergency=Broken())
+    try:
+        for call in (broken.route, broken.plan):
+            with pytest.raises(RuntimeError, match="emergency check unavailable"):
+                call("scan my liver")
+    finally:
+        broken.stop_side_threads()
