@@ -204,6 +204,11 @@ class AuthSettings(BaseModel):
 
     enabled: bool = True
     tokens: list[TokenSpec] = Field(default_factory=list)
+    #: ``POST /robots/{id}/estop`` without a valid token, for a robot that has a heartbeat or that this server
+    #: has sent work to (the console's stop button works before log-in): a stop must never be harder than a
+    #: start. Anyone who can reach the server can then stop such a robot — the safe direction, audited with
+    #: the client's address. Switch off where the network reaching the server is not the clinic's own.
+    anonymous_estop: bool = True
 
 
 class BatchingSettings(BaseModel):

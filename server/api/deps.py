@@ -65,12 +65,29 @@ async def viewer_or_query_token(
     return await authorize(request, "viewer", header)
 
 
+#: Who an e-stop without a valid token is (``auth.anonymous_estop``).
+ANONYMOUS_STOPPER = "anonymous-estop"
+
+
+async def stopper(request: Request,
+                  _credentials: HTTPAuthorizationCredentials | None = Security(bearer_scheme)) -> Principal | None:
+    """The caller of an e-stop: a valid token of any role, else None where ``auth.anonymous_estop`` lets
+    a stop through without one (the route then checks that the robot is known); else 401 as usual."""
+    try:
+        return request.app.state.auth.identify(request.headers.get("authorization"))
+    except AuthError:
+        if not request.app.state.settings.auth.anonymous_estop:
+            return await authorize(request, "viewer")
+        return None
+
+
 ServicesDep = Annotated[Services, Depends(get_services)]
 AuditDep = Annotated[AuditLog, Depends(get_audit)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 ViewerDep = Annotated[Principal, Depends(require("viewer"))]
 OperatorDep = Annotated[Principal, Depends(require("operator"))]
 StreamViewerDep = Annotated[Principal, Depends(viewer_or_query_token)]
+StopperDep = Annotated[Principal | None, Depends(stopper)]
 
 
 def valid_text(text: str) -> str:

@@ -14,8 +14,8 @@ import redis
 from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import StreamingResponse
 
-from server.api.deps import AuditDep, OperatorDep, StreamViewerDep, ViewerDep
-from server.api.schemas import ControlRequest, ControlResponse, ExecuteRequest, SessionResponse, SessionState
+from server.api.deps import ANONYMOUS_STOPPER, AuditDep, OperatorDep, StopperDep, StreamViewerDep, ViewerDep
+from server.api.schemas import ControlRequest, ControlResponse, EstopRequest, ExecuteRequest, SessionResponse, SessionState
 from server.execution.link import (
     RobotLatchedError,
     RobotLink,
@@ -167,3 +167,25 @@ async def control(robot_id: str, body: ControlRequest, request: Request, link: L
         raise HTTPException(exc.status, detail=exc.reason) from exc
     return ControlResponse(**await audited_control(request, link, audit, who, robot_id, body.action, body.delta_n,
                                                    body.reason))
+
+
+@router.post("/robots/{robot_id}/estop", response_model=ControlResponse, status_code=status.HTTP_202_ACCEPTED,
+             summary="E-stop a robot now: any token, or none where auth.anonymous_estop allows it")
+async def estop(robot_id: str, request: Request, link: LinkDep, who: StopperDep, audit: AuditDep,
+                body: EstopRequest | None = None) -> ControlResponse:
+    """The console's always-present stop button. Without a valid token the robot must be one this server
+    knows (a heartbeat, or work sent to it), so an anonymous caller cannot create streams for made-up ids."""
+    reason = (body.reason if body is not None else "") or "e-stop"
+    if who is None:
+        try:
+            known = robot_id in request.app.state.robots_seen or \
+                await link.heartbeat_age_s(link.names(robot_id)) is not None
+        except Exception as exc:
+            raise robot_errors(exc) from exc
+        if not known:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, detail=f"Robot {robot_id!r} is not known to this server: "
+                                "log in to stop it, or use the robot's own e-stop")
+        client = request.client.host if request.client else "unknown"
+        who = Principal(ANONYMOUS_STOPPER, "viewer")
+        reason = f"{reason} (no token, from {client})"
+    return ControlResponse(**await audited_control(request, link, audit, who, robot_id, "estop", None, reason))

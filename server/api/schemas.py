@@ -155,6 +155,10 @@ class ControlRequest(BaseModel):
         return self
 
 
+class EstopRequest(BaseModel):
+    reason: str = Field(default="", max_length=500)
+
+
 class ReplanRequest(BaseModel):
     """A plan that stopped at ``step_index``; ``reason`` is read as a subtask to find where to resume."""
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from uuid import uuid4
 
 import pytest
+import redis
 import uvicorn
 
 from server.api.app import create_app
@@ -47,6 +48,8 @@ STEP_S = 120.0    # any one wait of the flow
 STILL_MM_S = 2.0
 #: Above this it is sweeping (the sweep moves the probe along the skin at ~10 mm/s).
 MOVING_MM_S = 4.0
+#: The live controls that act at once from typed words (they stop or ease off the probe).
+STOP_DIRECTION = {"interrupt", "decrease_force", "estop"}
 
 
 def chromium_path() -> str:
@@ -182,11 +185,49 @@ def log_in(page, stack: Stack, token: str, robot: str = ROBOT) -> None:  # type:
 
 
 def plan_and_run(page, what: str) -> None:  # type: ignore[no-untyped-def]
-    """Type the scan command, wait for its plan, press run (the error cases check what follows)."""
+    """Type the scan command, wait for its plan, press run and say yes (the error cases check what follows)."""
     page.fill("#request-text", COMMAND)
     page.click("#send")
     wait_js(page, "!document.getElementById('execute').disabled", what)
     page.click("#execute")
+    page.wait_for_selector("#confirm:not([hidden])")
+    page.click("#confirm-yes")
+
+
+#: True when the e-stop is wholly inside the viewport and is the element under its own centre (nothing covers it).
+ESTOP_IN_REACH = """(() => { const b = document.getElementById('estop'); const r = b.getBoundingClientRect();
+  const inside = r.top >= 0 && r.left >= 0 && r.bottom <= innerHeight && r.right <= innerWidth && r.height > 30;
+  return inside && document.elementFromPoint((r.left + r.right) / 2, (r.top + r.bottom) / 2)?.closest('#estop') === b; })()"""
+
+
+def assert_estop_in_reach(page, where: str) -> None:  # type: ignore[no-untyped-def]
+    for scroll in ("0", "document.body.scrollHeight"):
+        page.evaluate(f"window.scrollTo(0, {scroll})")
+        assert page.evaluate(ESTOP_IN_REACH), f"the e-stop is not in reach ({where}, scrolled to {scroll})"
+    page.evaluate("window.scrollTo(0, 0)")
+
+
+def stream_entries(redis_url: str, key: str) -> list:  # type: ignore[type-arg]
+    from shared.streams import decode_entry
+
+    return [decode_entry(f) for _i, f in redis.Redis.from_url(redis_url).xrange(key)]
+
+
+@contextmanager
+def browser_page(playwright, width: int, height: int) -> Iterator:  # type: ignore[no-untyped-def, type-arg]
+    """A fresh Chromium page of the given viewport; page errors fail the test that opened it."""
+    errors: list[str] = []
+    with tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
+        context = playwright.chromium.launch_persistent_context(profile, executable_path=chromium_path(), headless=True,
+                                                                args=CHROMIUM_ARGS, viewport={"width": width, "height": height})
+        try:
+            pg = context.new_page()
+            pg.on("pageerror", lambda e: errors.append(str(e)))
+            pg.set_default_timeout(STEP_S * 1000)
+            yield pg
+        finally:
+            context.close()
+    assert not errors, errors
 
 
 def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]
@@ -209,8 +250,15 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert "valid on the graph" in page.inner_text("#plan-verdict")
     shot(page, "1-plan")
 
-    # Run it: the running step is highlighted live and the force plot moves against the set-point.
+    # Run it: nothing moves on the press alone; the plan is put in words and waits for a yes.
     page.click("#execute")
+    page.wait_for_selector("#confirm:not([hidden])")
+    assert "thyroid" in page.inner_text("#confirm-text") and "patient ready" in page.inner_text("#confirm-text")
+    time.sleep(1.0)
+    assert page.inner_text("#session-status") == "none", "a session started before the yes"
+    shot(page, "1b-confirm-run")
+    # Yes: the running step is highlighted live and the force plot moves against the set-point.
+    page.click("#confirm-yes")
     wait_js(page, "!!document.querySelector(\"#plan-graph .node.running[data-api='execute_robot']\")",
             "execute_robot highlighted as the running step")
     wait_js(page, "Number(document.getElementById('force-plot').dataset.points || 0) > 50 && "
@@ -222,6 +270,8 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert page.eval_on_selector_all("#plan-graph .node[data-status='completed']", "ns => ns.length") >= 2
     fps = float(page.get_attribute("#plot-fps", "data-value") or 0)
     assert fps >= 20, f"the force plot redraws at {fps:.0f} frames/s"
+    assert_estop_in_reach(page, "while scanning")
+    assert page.is_disabled("#execute"), "Run is offered again while the scan runs"
     shot(page, "2-scanning")
 
     # Interrupt: the session pauses and the probe stands still (telemetry keeps coming, the TCP does not move).
@@ -329,3 +379,92 @@ def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, playwri
             shot(pg, "7-spoken-request")
         finally:
             context.close()
+
+
+def test_nothing_moves_from_free_text_without_a_yes(stack: Stack, playwright, redis_url: str) -> None:  # type: ignore[no-untyped-def]
+    """Typed words that would resume or press harder are asked about and sent only on "yes"; words that
+    stop or ease off act at once; an answer leaves no plan to run. A robot with no agent: nothing moves."""
+    from shared.streams import ControlEnvelope, StreamNames
+
+    robot = f"bedside-{uuid4().hex[:6]}"
+    control = StreamNames.for_robot(robot, prefix=stack.prefix).control
+
+    def sent() -> list[str]:
+        return [e.action for e in stream_entries(redis_url, control) if isinstance(e, ControlEnvelope)]
+
+    def say(page, text: str) -> None:  # type: ignore[no-untyped-def]
+        before = page.locator("#log li").count()
+        page.fill("#request-text", text)
+        page.click("#send")
+        wait_js(page, f"document.querySelectorAll('#log li').length > {before + 1} || "
+                "!document.getElementById('confirm').hidden", f"the reply to {text!r}")
+
+    with browser_page(playwright, 1280, 800) as page:
+        log_in(page, stack, stack.token, robot=robot)
+        page.wait_for_selector("#app:not([hidden])")
+        say(page, "ok carry on with the scan now")
+        page.wait_for_selector("#confirm:not([hidden])")
+        assert "Resume" in page.inner_text("#confirm-text"), page.inner_text("#confirm-text")
+        assert page.evaluate("document.activeElement.id") == "confirm-yes"
+        assert_estop_in_reach(page, "asking to resume")
+        shot(page, "8-confirm-resume")
+        assert sent() == [], "a resume was sent before the yes"
+        page.click("#confirm-no")
+        assert page.locator("#confirm").is_hidden() and sent() == []
+        say(page, "you can press a bit harder")
+        page.wait_for_selector("#confirm:not([hidden])")
+        assert "harder" in page.inner_text("#confirm-text") and sent() == []
+        page.click("#confirm-yes")
+        wait_js(page, "[...document.querySelectorAll('#log li')].some(li => li.textContent.includes('control sent: increase_force'))",
+                "the force increase sent after yes")
+        assert sent() == ["increase_force"]
+        say(page, "stop")
+        wait_js(page, "[...document.querySelectorAll('#log li')].filter(li => li.textContent.includes('control sent:')).length >= 2",
+                "the stop sent at once")
+        assert page.locator("#confirm").is_hidden() and len(sent()) == 2 and sent()[1] in STOP_DIRECTION, sent()
+        # A scan plan, then a question: the answer leaves no plan on screen and nothing to run.
+        page.fill("#request-text", COMMAND)
+        page.click("#send")
+        wait_js(page, "!document.getElementById('execute').disabled", "a plan to run")
+        page.fill("#request-text", "what does the gel do?")
+        page.click("#send")
+        wait_js(page, "!document.getElementById('answer').hidden", "the answer")
+        assert page.is_disabled("#execute") and page.locator("#plan-graph .node").count() == 0
+        assert len(sent()) == 2
+
+
+@pytest.mark.parametrize("width,height", [(1280, 800), (800, 1280)])
+def test_the_estop_is_in_reach_and_works_before_log_in(stack: Stack, playwright, redis_url: str, width: int,  # type: ignore[no-untyped-def]
+                                                       height: int) -> None:
+    """Before log-in only the log-in form and the e-stop show; the e-stop is in the viewport at both sizes
+    and, pressed with no token, stops a robot the server knows (it has a heartbeat): audited, on the
+    robot's e-stop stream. For a robot the server does not know it says so, in words."""
+    from shared.streams import ControlEnvelope, HeartbeatEnvelope, StreamNames, encode_entry
+
+    robot = f"stop-{uuid4().hex[:6]}"
+    names = StreamNames.for_robot(robot, prefix=stack.prefix)
+    redis.Redis.from_url(redis_url).xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot, source="agent", seq=0)))
+    with browser_page(playwright, width, height) as page:
+        page.goto(stack.url + "/")
+        page.wait_for_selector("body[data-ready='true']")
+        assert page.locator("#login").is_visible() and page.locator("#app").is_hidden()
+        assert_estop_in_reach(page, f"before log-in at {width}x{height}")
+        page.focus("#estop")
+        ring = page.evaluate("getComputedStyle(document.getElementById('estop')).outlineWidth")
+        assert float(ring.removesuffix("px")) >= 3, f"the e-stop's focus ring is {ring}"
+        shot(page, f"9-before-login-{width}x{height}")
+        page.fill("#robot-id", robot)
+        page.click("#estop")
+        wait_js(page, "Number(document.getElementById('estop').dataset.sent || 0) >= 1", "the e-stop accepted",
+                timeout_s=30)
+        stops = [e for e in stream_entries(redis_url, names.emergency) if isinstance(e, ControlEnvelope)]
+        assert [e.action for e in stops] == ["estop"] and "no token" in stops[0].reason, stops
+        page.fill("#robot-id", "nobody-knows-this-robot")
+        page.click("#estop")
+        wait_js(page, "document.getElementById('error').textContent.includes('NOT accepted')", "the refusal in words",
+                timeout_s=30)
+        assert "not known" in page.inner_text("#error")
+        log_in(page, stack, stack.token, robot=robot)
+        page.wait_for_selector("#app:not([hidden])")
+        assert_estop_in_reach(page, f"logged in at {width}x{height}")
+        shot(page, f"10-logged-in-{width}x{height}")

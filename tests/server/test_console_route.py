@@ -9,6 +9,7 @@ import re
 import tomllib
 from fnmatch import fnmatch
 from pathlib import Path
+from uuid import uuid4
 
 import cv2
 import numpy as np
@@ -20,6 +21,7 @@ from robot_agent.skills.analysis import OUTLINE_MAX_POINTS, outline
 from server.console.routes import STATIC_DIR
 from server.settings import Settings
 from shared.streams import (
+    ControlEnvelope,
     FrameEnvelope,
     HeartbeatEnvelope,
     ReportEnvelope,
@@ -164,3 +166,36 @@ def test_a_key_frame_is_never_dropped_for_coming_too_soon(redis_client, stream_n
     assert pub.publish_frame(frame_id="key-1", key=True, **kw)  # the report's key frame gets through
     ids = [decode_entry(f).frame_id for _i, f in redis_client.xrange(stream_names.frames)]
     assert ids == ["live-1", "key-1"]
+
+
+def test_the_estop_needs_no_token_for_a_known_robot_and_says_why_for_an_unknown_one(
+    client: TestClient, settings: Settings, redis_url: str
+) -> None:
+    """A stop is never harder than a start (docs/console.md): with ``auth.anonymous_estop`` an e-stop
+    without a token (or with a wrong one) reaches a robot that has a heartbeat, on its emergency stream,
+    audited as anonymous; a made-up robot id gets a 404 in words and no stream; any token works as usual."""
+    robot = f"estop-{uuid4().hex[:6]}"
+    names = StreamNames.for_robot(robot, prefix=settings.redis_prefix)
+    r = redis.Redis.from_url(redis_url)
+    r.xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot, source="agent", seq=0)))
+    for headers in ({"Authorization": ""}, {"Authorization": "Bearer not-a-token"}, bearer(VIEWER_TOKEN)):
+        resp = client.post(f"/robots/{robot}/estop", headers=headers, json={"reason": "test"})
+        assert resp.status_code == 202, resp.text
+    stops = [decode_entry(f) for _i, f in r.xrange(names.emergency)]
+    assert all(isinstance(e, ControlEnvelope) and e.action == "estop" for e in stops) and len(stops) == 3
+    assert ["no token" in e.reason for e in stops] == [True, True, False], [e.reason for e in stops]
+    unknown = f"nobody-{uuid4().hex[:6]}"
+    resp = client.post(f"/robots/{unknown}/estop", headers={"Authorization": ""})
+    assert resp.status_code == 404 and "not known" in resp.json()["detail"], resp.text
+    assert not r.exists(StreamNames.for_robot(unknown, prefix=settings.redis_prefix).emergency)
+    # Any token stops any robot, known or not, as /control does.
+    assert client.post(f"/robots/{unknown}/estop").status_code == 202
+
+
+def test_without_anonymous_estop_a_stop_needs_a_token(settings: Settings) -> None:
+    from server.api.app import create_app
+
+    strict = settings.model_copy(update={"auth": settings.auth.model_copy(update={"anonymous_estop": False})})
+    with TestClient(create_app(strict)) as app_client:
+        resp = app_client.post(f"/robots/{settings.execution.default_robot_id}/estop")
+        assert resp.status_code == 401 and "token" in resp.json()["detail"].lower(), resp.text

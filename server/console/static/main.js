@@ -11,9 +11,13 @@ const $ = (id) => document.getElementById(id);
 const STATUS_POLL_MS = 2000;
 const FORCE_STEP_N = 0.5;
 const FINAL = new Set(["completed", "failed", "interrupted", "estop", "skipped", "rejected"]);
+//: Controls that act at once from free text or voice: they stop or ease the probe. Anything that starts or
+//: presses harder waits for a person's "yes" (docs/console.md, "Nothing moves without a yes").
+const STOP_DIRECTION = new Set(["interrupt", "decrease_force", "estop"]);
+const words = (id) => String(id).replaceAll("_", " ");
 
 const state = { robot: null, plan: null, session: null, events: null, lastTcp: null, segFrameId: null,
-  segOutline: null, segOrgan: null };
+  segOutline: null, segOrgan: null, latched: false, pending: null, defaultRobot: "robot-1" };
 let graph, plot, live;
 
 function showError(message) { const e = $("error"); e.textContent = message; e.hidden = false; log(`error: ${message}`); }
@@ -35,6 +39,44 @@ function setSession(status) {
   $("interrupt").disabled = !active || status === "paused";
   $("continue").disabled = !active || status !== "paused";
   $("force-up").disabled = !active; $("force-down").disabled = !active;
+  updateRun();
+}
+
+function sessionActive() { return Boolean(state.session) && !FINAL.has($("session-status").dataset.status); }
+
+/** Run is offered only for a valid plan, with no session running and no e-stop latched. */
+function updateRun() {
+  $("execute").disabled = !state.plan || !state.plan.valid || !state.plan.steps.length || state.latched || sessionActive();
+}
+
+// ------------------------------------------------------------------ confirmation before motion
+/** Ask before anything that moves the probe; `action` runs only on the "yes" press. */
+function confirmThen(question, detail, yesLabel, action) {
+  state.pending = action;
+  $("confirm-text").textContent = question;
+  $("confirm-detail").textContent = detail;
+  $("confirm-yes").textContent = yesLabel;
+  $("confirm").hidden = false;
+  $("confirm-yes").focus();
+}
+
+function closeConfirm() { state.pending = null; $("confirm").hidden = true; }
+
+function onConfirm(yes) {
+  const action = state.pending;
+  closeConfirm();
+  if (yes && action) action(); else log("cancelled: nothing was sent to the robot");
+  $("request-text").focus();
+}
+
+/** The plan in words: organ and side, probe, where the report goes. */
+function describePlan(plan) {
+  const args = Object.assign({}, ...plan.steps.map((s) => s.args));
+  const organ = args.organ ? `${args.side && args.side !== "none" ? `${words(args.side)} ` : ""}${words(args.organ)}` : null;
+  const parts = [organ ? `Scan the ${organ}` : `Run ${plan.steps.length} steps`];
+  if (args.probe) parts.push(`with the ${args.probe} probe`);
+  if (args.department) parts.push(`and report to ${words(args.department)}`);
+  return parts.join(" ");
 }
 
 // ------------------------------------------------------------------ status banner
@@ -50,6 +92,8 @@ async function pollStatus() {
   if (!auth.token) return;
   try {
     const r = await api(`/robots/${encodeURIComponent(state.robot)}/status`);
+    state.latched = Boolean(r.estop_latched);
+    updateRun();
     if (r.estop_latched) pill("robot-status", `${r.robot_id}: E-STOP latched`, "bad");
     else if (r.online) pill("robot-status", `${r.robot_id} online`, "ok");
     else pill("robot-status", `${r.robot_id} OFFLINE${r.heartbeat_age_s === null ? "" : ` (last beat ${Math.round(r.heartbeat_age_s)} s ago)`}`, "bad");
@@ -92,6 +136,15 @@ function showRoute(out) {
   $("route-bar").style.width = `${(100 * conf).toFixed(0)}%`;
 }
 
+function clearPlan() {
+  state.plan = null;
+  graph.draw([], []);
+  $("plan-steps").replaceChildren();
+  $("plan-verdict").textContent = "";
+  closeConfirm();
+  updateRun();
+}
+
 function showPlan(plan) {
   state.plan = plan;
   graph.draw(plan.steps, plan.edges);
@@ -102,7 +155,7 @@ function showPlan(plan) {
   }));
   $("plan-verdict").textContent = plan.valid ? `valid on the graph · ${plan.planner}`
     : `REJECTED: ${plan.violations.map((v) => v.message).join("; ")}`;
-  $("execute").disabled = !plan.valid || !plan.steps.length;
+  updateRun();
 }
 
 /** An answer with the passages it quotes (id, title, licence), or a referral / emergency advice. */
@@ -127,12 +180,16 @@ function showAnswer(ans) {
 
 async function submit(text) {
   clearError();
+  closeConfirm();
   $("answer").hidden = true;
   $("send").disabled = true;
   log(`request: ${text}`);
   try {
     const out = await api("/plan", { method: "POST", body: { text, robot_id: state.robot } });
     showRoute(out);
+    // An answer, a question back or a refusal leaves no runnable plan behind (a running session keeps its graph).
+    const multiStep = out.intent === "robot" && out.valid && out.steps.length > 1 && !out.emergency;
+    if (!multiStep && !sessionActive()) clearPlan();
     if (out.emergency) {
       // The server has already sent the interrupt; say what to do, loudly, and show no plan to run.
       showAnswer({ text: out.advice, sources: [], emergency: true });
@@ -146,7 +203,15 @@ async function submit(text) {
       log(`answer (${ans.refusal ? `referred: ${ans.refusal}` : `${ans.sources.length} source(s)`})`);
     } else if (out.valid && out.steps.length === 1 && out.steps[0].api in CONTROL_APIS) {
       const s = out.steps[0];
-      await control(CONTROL_APIS[s.api], s.args.delta_n);
+      const action = CONTROL_APIS[s.api];
+      if (STOP_DIRECTION.has(action)) await control(action, s.args.delta_n);
+      else if (action === "continue") {
+        confirmThen("Resume the paused scan?", `You said: “${text}”. The probe will move again.`, "Yes, resume",
+          () => control("continue"));
+      } else {
+        const n = s.args.delta_n ?? FORCE_STEP_N;
+        confirmThen(`Press harder by ${n} N?`, `You said: “${text}”.`, "Yes, press harder", () => control(action, n));
+      }
     } else {
       showPlan(out);
     }
@@ -158,6 +223,14 @@ async function submit(text) {
 }
 
 // ------------------------------------------------------------------ execution
+function askToRun() {
+  if (!state.plan) return;
+  const plan = state.plan;
+  confirmThen(`${describePlan(plan)} on ${state.robot}. Is the patient ready?`,
+    "Lying in position, gel on the skin, told the probe will touch them. The robot starts when you press Yes.",
+    "Yes, start the scan", execute);
+}
+
 async function execute() {
   clearError();
   $("execute").disabled = true;
@@ -222,7 +295,7 @@ async function onEnd(outcome) {
   graph.clearRunning();
   setSession(outcome.status || "completed");
   log(`session ended: ${outcome.status}${outcome.reason ? ` — ${outcome.reason}` : ""}`);
-  $("execute").disabled = !state.plan || !state.plan.valid;
+  updateRun();
   try {
     showReport(await api(`/sessions/${state.session.session_id}/report`));
   } catch (err) {
@@ -257,6 +330,18 @@ async function showReport(rep) {
   $("report-frames").dataset.count = String(figs.length);
 }
 
+/** The e-stop works before log-in too (the server's auth.anonymous_estop): a stop is never harder than a start. */
+async function estop() {
+  const robot = state.robot || $("robot-id").value.trim() || state.defaultRobot;
+  try {
+    await api(`/robots/${encodeURIComponent(robot)}/estop`, { method: "POST", body: { reason: "console e-stop" } });
+    log(`E-STOP sent to ${robot}`);
+    $("estop").dataset.sent = String(Number($("estop").dataset.sent || 0) + 1);
+  } catch (err) {
+    showError(`The e-stop was NOT accepted — use the robot's own e-stop. ${err.message}`);
+  }
+}
+
 async function control(action, deltaN) {
   clearError();
   try {
@@ -278,9 +363,12 @@ async function start() {
   graph = new PlanGraph($("plan-graph"));
   plot = new ForcePlot($("force-plot"), { onFps: (fps) => { $("plot-fps").textContent = fps.toFixed(0); $("plot-fps").dataset.value = fps.toFixed(1); } });
   live = new LiveFrame($("us-frame"), $("frame-id"));
+  // A spoken request goes into the box and is planned at once: stops act, anything that moves asks first.
   new Mic($("mic"), { onText: (t) => { $("request-text").value = t; submit(t); }, onError: showError });
+  $("estop").addEventListener("click", estop);
   let config = { default_robot_id: "robot-1" };
   try { config = await api("/console/config.json"); } catch (err) { showError(err.message); }
+  state.defaultRobot = config.default_robot_id;
   $("robot-id").value = auth.robot || config.default_robot_id;
   $("login-form").addEventListener("submit", (e) => { e.preventDefault(); clearError(); login($("token").value.trim(), $("robot-id").value.trim()); });
   $("logout").addEventListener("click", () => logout());
@@ -290,12 +378,14 @@ async function start() {
     if (!text) { showError("Invalid request: type what you want first."); return; }
     submit(text);
   });
-  $("execute").addEventListener("click", execute);
+  $("execute").addEventListener("click", askToRun);
+  $("confirm-yes").addEventListener("click", () => onConfirm(true));
+  $("confirm-no").addEventListener("click", () => onConfirm(false));
+  $("confirm").addEventListener("keydown", (e) => { if (e.key === "Escape") onConfirm(false); });
   $("interrupt").addEventListener("click", () => control("interrupt"));
   $("continue").addEventListener("click", () => control("continue"));
   $("force-up").addEventListener("click", () => control("increase_force", FORCE_STEP_N));
   $("force-down").addEventListener("click", () => control("decrease_force", FORCE_STEP_N));
-  $("estop").addEventListener("click", () => control("estop"));
   setInterval(pollStatus, STATUS_POLL_MS);
   if (auth.token) login(auth.token, $("robot-id").value); else { $("login").hidden = false; pollStatus(); }
   document.body.dataset.ready = "true";
