@@ -135,7 +135,8 @@ async def execute(body: ExecuteRequest, request: Request, link: LinkDep, who: Op
 @router.get("/sessions/{session_id}", response_model=SessionState, summary="A session's state and step outcomes")
 async def session_state(session_id: str, link: LinkDep, _who: ViewerDep) -> SessionState:
     try:
-        return SessionState(**await link.state(await link.session(session_id)))
+        session = await link.session(session_id)
+        return SessionState(**await link.state(session), plan=session.plan)
     except Exception as exc:
         raise robot_errors(exc) from exc
 

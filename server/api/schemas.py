@@ -138,6 +138,7 @@ class SessionState(BaseModel):
                         "estop, rejected")
     outcome: dict[str, Any] | None = None
     steps: list[StepState]
+    plan: Plan | None = Field(default=None, description="The plan the session runs (a console that reloads redraws it).")
 
 
 class ControlRequest(BaseModel):

@@ -28,6 +28,7 @@ from shared.streams import (
     CommandEnvelope,
     ControlAction,
     ControlEnvelope,
+    HeartbeatEnvelope,
     StepEventEnvelope,
     StreamNames,
     TelemetryBatchEnvelope,
@@ -92,6 +93,10 @@ class RobotLink:
     def _session_key(self, session_id: str) -> str:
         return f"{self.prefix}:session:{session_id}"
 
+    def _latest_session_key(self, robot_id: str) -> str:
+        """The robot's most recent session id, so a console that reloads finds the scan it was following."""
+        return f"{self.prefix}:latest-session:{robot_id}"
+
     # ------------------------------------------------------------------ plans and sessions
     async def remember_plan(self, plan: Plan) -> None:
         """Keep a validated plan so ``POST /execute`` can name it by id."""
@@ -121,6 +126,7 @@ class RobotLink:
         async with self.redis.pipeline(transaction=True) as tx:
             tx.hset(self._session_key(session.session_id), mapping=record)
             tx.expire(self._session_key(session.session_id), self.settings.session_ttl_s)
+            tx.set(self._latest_session_key(session.robot_id), session.session_id, ex=self.settings.session_ttl_s)
             tx.xadd(names.commands, encode_entry(env))
             tx.xadd(names.audit, {"v": "1", "kind": "execute", "body": json.dumps(
                 {"session_id": session.session_id, "plan_id": plan.plan_id, "idempotency_key": session.idempotency_key})})
@@ -143,6 +149,17 @@ class RobotLink:
             seen = "never sent a heartbeat" if age is None else f"last beat {age:.0f} s ago"
             raise RobotOfflineError(f"robot {names.robot_id} is offline ({seen}); start its agent "
                                     f"(uspilot agent --robot-id {names.robot_id})")
+
+    async def latest_session_id(self, names: StreamNames) -> str | None:
+        """The id of the last session sent to the robot (None: none within the session TTL)."""
+        raw = await self.redis.get(self._latest_session_key(names.robot_id))
+        return raw.decode() if isinstance(raw, bytes) else raw
+
+    async def agent_state(self, names: StreamNames) -> str | None:
+        """What the agent's last heartbeat said it was doing: idle, busy, held (interrupted) or estop."""
+        last = await self.redis.xrevrange(names.heartbeat, count=1)
+        env = _decode(last[0][1]) if last else None
+        return env.state if isinstance(env, HeartbeatEnvelope) else None
 
     async def session(self, session_id: str) -> Session:
         raw = await self.redis.hgetall(self._session_key(session_id))

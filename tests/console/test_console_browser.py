@@ -285,6 +285,16 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert page.is_enabled("#continue") and not page.is_enabled("#interrupt")
     shot(page, "3-interrupted")
 
+    # A reload mid-scan: the page finds the robot's session again, still paused, its graph caught up.
+    t0 = time.monotonic()
+    page.reload()
+    wait_js(page, "document.getElementById('session-status').dataset.status === 'paused' && "
+            "document.querySelector(\"#plan-graph .node[data-api='execute_robot']\")?.dataset.status === 'started'",
+            "the paused session found again after a reload", timeout_s=60)
+    (ARTIFACTS / "reload-rejoin.txt").write_text(f"reload to the paused session on screen: {time.monotonic() - t0:.2f} s\n")
+    assert page.is_enabled("#continue") and not page.is_enabled("#interrupt") and page.is_disabled("#execute")
+    shot(page, "3b-after-reload")
+
     # Continue: it finishes, and the report shows with its key frames (the segmentation outlined).
     page.click("#continue")
     wait_js(page, "document.getElementById('session-status').dataset.status !== 'paused'", "status running again")

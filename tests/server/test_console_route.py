@@ -109,8 +109,13 @@ def test_latest_frame_report_and_robot_status_come_from_the_agents_streams(
     plan = {"request": "scan the thyroid", "graph_id": "ultrasound", "planner": "test", "edges": [[0, 1]],
             "steps": [{"api": "segment_organ", "args": {"organ": "thyroid"}},
                       {"api": "publish_report", "args": {"department": "endocrinology"}}]}
+    assert status["latest_session_id"] is None and status["agent_state"] == "ok"
     session = client.post("/execute", json={"plan": plan, "robot_id": robot}).json()
     sid, plan_id = session["session_id"], session["plan_id"]
+    # A console that reloads finds the session again, with the plan to redraw.
+    assert client.get(f"/robots/{robot}/status").json()["latest_session_id"] == sid
+    again = client.get(f"/sessions/{sid}").json()
+    assert [s["api"] for s in again["plan"]["steps"]] == ["segment_organ", "publish_report"], again
     assert client.get(f"/sessions/{sid}/frame").status_code == 204  # nothing streamed yet
 
     def frame(frame_id: str, value: int, source: str = "ultrasound", plan: str = plan_id) -> None:

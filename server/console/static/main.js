@@ -94,6 +94,7 @@ async function pollStatus() {
     const r = await api(`/robots/${encodeURIComponent(state.robot)}/status`);
     state.latched = Boolean(r.estop_latched);
     updateRun();
+    if (!state.session && r.latest_session_id) await rejoin(r);
     if (r.estop_latched) pill("robot-status", `${r.robot_id}: E-STOP latched`, "bad");
     else if (r.online) pill("robot-status", `${r.robot_id} online`, "ok");
     else pill("robot-status", `${r.robot_id} OFFLINE${r.heartbeat_age_s === null ? "" : ` (last beat ${Math.round(r.heartbeat_age_s)} s ago)`}`, "bad");
@@ -118,8 +119,29 @@ async function login(token, robot) {
   pollStatus();
 }
 
+/** After a reload (or a log-in on another console) the robot may be scanning: find its latest session
+ *  and, if it has not ended, follow it again. The event stream replays the session's past events, so the
+ *  graph catches up; the agent's heartbeat says whether the scan is held (paused). */
+async function rejoin(robotStatus) {
+  const id = robotStatus.latest_session_id;
+  if (state.rejoinTried === id) return;
+  state.rejoinTried = id;
+  try {
+    const st = await api(`/sessions/${encodeURIComponent(id)}`);
+    if (FINAL.has(st.status) || !st.plan || state.session) return;
+    showPlan({ ...st.plan, valid: true, violations: [] });
+    follow({ session_id: st.session_id, robot_id: st.robot_id, events_url: `/sessions/${encodeURIComponent(id)}/events` });
+    if (robotStatus.agent_state === "held") setSession("paused");
+    log(`rejoined the running session ${id}`);
+  } catch (err) {
+    if (!(err instanceof ApiError && err.status === 404)) showError(err.message);
+  }
+}
+
 function logout(message) {
   auth.clear();
+  if (state.events) state.events.close();
+  state.events = null; state.session = null; state.rejoinTried = null;
   $("app").hidden = true; $("login").hidden = false; $("logout").hidden = true;
   pill("who", "", "unknown");
   if (message) showError(message);
