@@ -113,6 +113,7 @@ class SimRunner:
 
     # ------------------------------------------------------------------ StepRunner
     def run_step(self, ctx: StepContext) -> StepOutcome:
+        self.begin_exam(ctx.plan.plan_id, ctx.plan.continues)
         return self.run_call(ctx.plan.plan_id, ctx.step_index, ctx.call.api, ctx.call.args, ctx.guard,
                              frames=ctx.frames)
 
@@ -139,8 +140,13 @@ class SimRunner:
         self.motion.limiter.reset()
 
     # ------------------------------------------------------------------ direct use (sim CLI, benches)
-    def begin_exam(self, plan_id: str) -> None:
+    def begin_exam(self, plan_id: str, continues: str | None = None) -> None:
+        """A new plan is a new exam: fresh exam state and, unless it finishes the plan that ran last
+        (``continues``, a replan), the configured force set-point — a live change holds for one exam
+        only, so one patient's "press harder" never reaches the next patient."""
         if self.state.plan_id != plan_id:
+            if continues is None or continues != self.state.plan_id:
+                self.motion.admittance.restore_default_setpoint()
             self.state = ExamState(plan_id=plan_id)
             self.imaging.start_exam(plan_id)
             self.imaging.depth_cm, self.imaging.gain_db = None, 50.0

@@ -98,7 +98,7 @@ def checked_plan_json(plan: Plan, violations: list[PlanViolation]) -> dict:
     """The plan fields every response carries, with the graph check's outcome."""
     return {"plan_id": plan.plan_id, "graph_id": plan.graph_id, "planner": plan.planner, "subtasks": plan.subtasks,
             "steps": [s.model_dump() for s in plan.steps], "edges": [list(e) for e in plan.edges],
-            "valid": not violations, "violations": [v.model_dump() for v in violations]}
+            "valid": not violations, "violations": [v.model_dump() for v in violations], "continues": plan.continues}
 
 
 @dataclass

@@ -36,6 +36,9 @@ class Plan(BaseModel):
     edges: list[tuple[int, int]] = Field(default_factory=list)
     planner: str
     created_at: AwareDatetime = Field(default_factory=partial(datetime.now, UTC))
+    #: The plan this one finishes (a replan after an interrupted or failed step): the same exam, so the
+    #: agent keeps that exam's force set-point; every other plan is a new exam and starts at the default.
+    continues: str | None = None
 
     _check_version = field_validator("schema_version")(check_schema_version)
 

@@ -124,6 +124,10 @@ class AxialAdmittance:
         target = self.state.target_n if keep_setpoint and self.state.target_n > 0 else c.default_setpoint_n
         self.state = AdmittanceState(x=x, v=0.0, setpoint_n=target, target_n=target, wrench=self.state.wrench)
 
+    def restore_default_setpoint(self) -> float:
+        """Head back to the configured set-point (a new exam); reached through the ramp, never a jump."""
+        return self.request_setpoint(self.config.default_setpoint_n)
+
     def request_setpoint(self, value: float) -> float:
         """New target force (clamped to the configured range); reached through the ramp."""
         self.state.target_n = clamp_setpoint(value, self.config)

@@ -67,6 +67,8 @@ class CheckedPlan(BaseModel):
     edges: list[list[int]]
     valid: bool = Field(description="False when the plan breaks the API graph; such a plan is never executed.")
     violations: list[Violation]
+    continues: str | None = Field(default=None, description="The plan this one finishes (a replan): the same exam, "
+                                  "so the robot keeps that exam's force set-point.")
 
 
 class PlanRequest(TextRequest):

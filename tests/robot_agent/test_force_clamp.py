@@ -97,3 +97,29 @@ def test_a_huge_force_delta_on_the_control_stream_is_clamped_reported_and_under_
     assert sim_runner.settings.admittance == AdmittanceConfig()
     assert sim_runner.motion.admittance.config == AdmittanceConfig()
     sim_runner.motion.admittance.request_setpoint(adm_cfg.default_setpoint_n)
+
+
+def test_each_exam_starts_at_the_configured_setpoint_and_a_replan_keeps_its_own(
+    redis_client: redis.Redis, stream_names: StreamNames, redis_url: str, sim_runner: SimRunner,
+) -> None:
+    """One patient's "press harder" never reaches the next patient: through the real daemon, a new plan
+    starts at the configured set-point whatever the last exam left; a replan (``continues``) of the plan
+    that just ran keeps that exam's set-point; the plan after it is a new exam again."""
+    names, default = stream_names, sim_runner.settings.admittance.default_setpoint_n
+    sim_runner.motion.admittance.request_setpoint(default + 4.0)  # what the previous patient's exam left
+
+    def before(plan, key: str) -> float:  # type: ignore[no-untyped-def]
+        send_command(redis_client, names, plan, key)
+        outcome = wait_for(lambda: _outcome(redis_client, names, key), timeout=60, what=f"plan {key}")
+        assert outcome["status"] == "completed", outcome
+        done = [e for e in events(redis_client, names, key) if e.status == "completed"]
+        return float(done[0].result["setpoint_before_n"])
+
+    first = make_plan([{"api": "increase_force", "args": {"delta_n": 2.0}}])
+    with running_agent(agent_config(names, redis_url), sim_runner):  # type: ignore[arg-type]
+        assert before(first, "exam-1") == pytest.approx(default)
+        rest = make_plan([{"api": "increase_force", "args": {"delta_n": 1.0}}]).model_copy(
+            update={"continues": first.plan_id})
+        assert before(rest, "exam-1-rest") == pytest.approx(default + 2.0)
+        assert before(make_plan([{"api": "decrease_force", "args": {"delta_n": 1.0}}]), "exam-2") == pytest.approx(default)
+    sim_runner.motion.admittance.request_setpoint(default)

@@ -134,7 +134,7 @@ def test_replan_endpoint(client, thyroid_plan: Plan) -> None:
     assert ok.status_code == 200, ok.text
     assert [s["api"] for s in ok.json()["steps"]] == ["detect_organ", "execute_robot", "segment_organ",
                                                       "publish_report"]
-    assert ok.json()["valid"] is True
+    assert ok.json()["valid"] is True and ok.json()["continues"] == thyroid_plan.plan_id
     bad_step = client.post("/replan", json={**body, "step_index": 9})
     assert bad_step.status_code == 422 and "outside" in bad_step.json()["detail"]
     broken = thyroid_plan.model_dump(mode="json")

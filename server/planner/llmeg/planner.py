@@ -222,7 +222,7 @@ class LLMEGPlanner:
         steps = prefix + list(plan.steps[start:])
         subtasks = plan.subtasks[start:] if len(plan.subtasks) == len(plan.steps) else list(plan.subtasks)
         new = Plan(request=plan.request, graph_id=plan.graph_id, subtasks=subtasks, steps=steps,
-                   edges=chain_edges(len(steps)), planner=f"{self.method}:replan")
+                   edges=chain_edges(len(steps)), planner=f"{self.method}:replan", continues=plan.plan_id)
         note = f"{outcome} at step {step_index} ({plan.steps[step_index].api}); resume at step {start}"
         return PlannerOutput(plan=new, raw_subtasks=note + (f", first {prefix[0].api}" if prefix else ""))
 
