@@ -478,3 +478,39 @@ def test_the_estop_is_in_reach_and_works_before_log_in(stack: Stack, playwright,
         page.wait_for_selector("#app:not([hidden])")
         assert_estop_in_reach(page, f"logged in at {width}x{height}")
         shot(page, f"10-logged-in-{width}x{height}")
+
+
+def test_a_latched_robot_shows_what_happened_and_how_to_recover(stack: Stack, playwright, redis_url: str) -> None:  # type: ignore[no-untyped-def]
+    """The robot's latch (written by its agent; here by the test, for a robot with no agent) puts a stop
+    panel on screen: what the probe is doing, who acts and the command, and Run stays disabled for a valid
+    plan; once the latch is cleared the panel and the old error go and Run comes back."""
+    from shared.latch import latch_record
+    from shared.streams import HeartbeatEnvelope, StreamNames, encode_entry
+
+    robot = f"latched-{uuid4().hex[:6]}"
+    names = StreamNames.for_robot(robot, prefix=stack.prefix)
+    r = redis.Redis.from_url(redis_url)
+    r.xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot, source="agent", seq=0)))
+    r.set(names.latch, latch_record("estop", "console e-stop"))
+    try:
+        with browser_page(playwright, 1280, 800) as page:
+            log_in(page, stack, stack.token, robot=robot)
+            page.wait_for_selector("#stop-panel:not([hidden])")
+            what, how = page.inner_text("#stop-what"), page.inner_text("#stop-how")
+            assert "may still be touching the patient" in what and "e-stop" in what, what
+            assert "uspilot agent --reset-estop --operator" in how, how
+            page.fill("#request-text", COMMAND)
+            page.click("#send")
+            wait_js(page, "document.querySelectorAll('#plan-graph .node').length > 0", "the plan while latched")
+            time.sleep(2.5)  # past a status poll
+            assert page.is_disabled("#execute"), "Run is offered while the robot is latched"
+            assert_estop_in_reach(page, "latched")
+            shot(page, "11-latched")
+            r.delete(names.latch)
+            wait_js(page, "document.getElementById('stop-panel').hidden && !document.getElementById('execute').disabled",
+                    "the panel gone and Run back after the reset", timeout_s=30)
+            r.set(names.latch, latch_record("protective_stop", "force 21.0 N above the 20.0 N ceiling"))
+            wait_js(page, "document.getElementById('stop-what').textContent.includes('lifted off the patient')",
+                    "a protective stop explained", timeout_s=30)
+    finally:
+        r.delete(names.latch)

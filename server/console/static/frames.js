@@ -36,6 +36,7 @@ export class LiveFrame {
   follow(sessionId) {
     this.stop();
     this.sessionId = sessionId; this.etag = null; this.overlay = null;
+    this.clear("waiting for the first frame of this session");
     const tick = async () => {
       if (this.sessionId !== sessionId) return;
       try { await this.poll(sessionId); } catch { /* a missed frame is shown by the next one */ }
@@ -45,6 +46,14 @@ export class LiveFrame {
   }
 
   stop() { clearTimeout(this.timer); this.timer = null; this.sessionId = null; }
+
+  /** A blank image, so a new session never shows the last session's frame as its own. */
+  clear(text) {
+    const ctx = this.canvas.getContext("2d");
+    ctx.fillStyle = "#000"; ctx.fillRect(0, 0, this.canvas.width, this.canvas.height);
+    this.canvas.dataset.overlay = "false";
+    this.label.textContent = text;
+  }
 
   /** The session ended: one last look (the segmented key frame comes at the very end), then stop. */
   async finish() {

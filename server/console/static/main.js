@@ -93,6 +93,7 @@ async function pollStatus() {
   try {
     const r = await api(`/robots/${encodeURIComponent(state.robot)}/status`);
     state.latched = Boolean(r.estop_latched);
+    showStopPanel(r);
     updateRun();
     if (!state.session && r.latest_session_id) await rejoin(r);
     if (r.estop_latched) pill("robot-status", `${r.robot_id}: E-STOP latched`, "bad");
@@ -102,6 +103,37 @@ async function pollStatus() {
     if (err instanceof ApiError && err.status === 401) { logout("Your token was refused: log in again."); return; }
     pill("robot-status", err instanceof ApiError && err.status === 503 ? "robot link down (Redis)" : "robot ?", "bad");
   }
+}
+
+/** While the robot is latched: what the probe is doing, who must act and how; gone (with the old error
+ *  and the frozen readouts) once a person at the robot has reset it. */
+function showStopPanel(r) {
+  const panel = $("stop-panel");
+  if (!r.estop_latched) {
+    if (!panel.hidden) {
+      panel.hidden = true;
+      clearError();
+      clearReadouts();
+      log(`${r.robot_id}: the stop was reset at the robot`);
+    }
+    return;
+  }
+  const lifted = /^protective stop/i.test(r.estop_reason || "");
+  $("stop-what").textContent = `${r.robot_id} is stopped (${r.estop_reason}). ${lifted
+    ? "The probe was lifted off the patient."
+    : "The arm halted where it was: the probe may still be touching the patient. Stay with the patient and keep them still."}`;
+  const how = $("stop-how");
+  how.replaceChildren("To go on, a person at the robot checks the patient and the arm, then runs on the robot PC: ");
+  const cmd = document.createElement("code");
+  cmd.textContent = "uspilot agent --reset-estop --operator YOUR-NAME";
+  how.append(cmd, ". Run stays disabled until then.");
+  if (panel.hidden) { panel.hidden = false; log(`${r.robot_id} STOPPED: ${r.estop_reason}`); }
+}
+
+/** Speed and force readouts that no longer describe the robot (a session ended, a stop was reset). */
+function clearReadouts() {
+  $("tcp-speed").textContent = "–"; delete $("tcp-speed").dataset.value;
+  $("force-now").textContent = "";
 }
 
 // ------------------------------------------------------------------ log-in
@@ -268,6 +300,7 @@ async function execute() {
 function follow(session) {
   if (state.events) state.events.close();
   state.session = session; state.lastTcp = null; state.segFrameId = null;
+  clearReadouts();
   $("session-id").textContent = session.session_id;
   $("report-panel").hidden = true;
   plot.reset();
@@ -316,6 +349,7 @@ async function onEnd(outcome) {
   live.finish();
   graph.clearRunning();
   setSession(outcome.status || "completed");
+  clearReadouts();
   log(`session ended: ${outcome.status}${outcome.reason ? ` — ${outcome.reason}` : ""}`);
   updateRun();
   try {
