@@ -241,13 +241,22 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     page.fill("#request-text", COMMAND)
     page.click("#send")
     wait_js(page, "document.querySelectorAll('#plan-graph .node').length > 0", "the plan graph")
-    assert page.inner_text("#route-intent") == "robot"
+    assert page.get_attribute("#route-intent", "data-intent") == "robot"
     assert float(page.get_attribute("#route-confidence", "data-value")) > 0.5
     apis = page.eval_on_selector_all("#plan-graph .node", "ns => ns.map(n => n.dataset.api)")
     assert "execute_robot" in apis and "publish_report" in apis, apis
     edges = page.eval_on_selector_all("#plan-graph .edge", "es => es.length")
     assert edges >= len(apis) - 1
+    # Plain words for people; the API calls, methods and ids only under "Details".
+    assert "checked" in page.inner_text("#plan-verdict") and "valid on the graph" not in page.inner_text("#plan-verdict")
+    steps = page.inner_text("#plan-steps")
+    assert "Mount the linear probe" in steps and "Find the thyroid" in steps and "endocrinology" in steps, steps
+    assert "change_probe" not in steps and "llmeg" not in page.inner_text("#plan-panel")
+    page.check("#details-toggle")
+    assert "change_probe(probe=linear)" in page.inner_text("#plan-steps")
     assert "valid on the graph" in page.inner_text("#plan-verdict")
+    shot(page, "1-plan-details")
+    page.uncheck("#details-toggle")
     shot(page, "1-plan")
 
     # Run it: nothing moves on the press alone; the plan is put in words and waits for a yes.
@@ -309,7 +318,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     wait_js(page, "Number(document.getElementById('report-frames').dataset.count || 0) >= 1", "report key frames")
     # The segmented key frame is the last live frame, drawn with the organ's outline over it.
     wait_js(page, "document.getElementById('us-frame').dataset.overlay === 'true'", "the segmentation outline")
-    assert "Dice" in page.inner_text("#overlay-organ")
+    assert "outlined" in page.inner_text("#overlay-organ") and "Dice" in page.text_content("#overlay-organ")
     page.locator("#report-panel").scroll_into_view_if_needed()
     shot(page, "4-report")
 
@@ -385,7 +394,7 @@ def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, playwri
             wait_js(pg, "document.getElementById('request-text').value.toLowerCase().includes('thyroid')",
                     "the spoken request in the request box", timeout_s=90)
             assert "doctor" not in pg.input_value("#request-text").lower()  # the wake word is not the request
-            wait_js(pg, "document.getElementById('route-intent').textContent === 'robot'", "the spoken request routed")
+            wait_js(pg, "document.getElementById('route-intent').dataset.intent === 'robot'", "the spoken request routed")
             shot(pg, "7-spoken-request")
         finally:
             context.close()

@@ -76,6 +76,7 @@ export class LiveFrame {
     this.count += 1;
     this.canvas.dataset.frames = String(this.count);
     this.canvas.dataset.overlay = ov ? "true" : "false";
-    this.label.textContent = `${resp.headers.get("X-Frame-Id")} · step ${step + 1}`;
+    this.label.textContent = `live image, step ${step + 1}`;
+    this.label.title = resp.headers.get("X-Frame-Id") || "";
   }
 }

@@ -2,7 +2,11 @@
 // Nodes are laid out in the plan's dependency order, a few per row; each node carries its step's live
 // status in data-status, and the running one also has the class "running".
 
+import { callText, shortWords } from "./words.js";
+
 const SVG = "http://www.w3.org/2000/svg";
+//: Each step state in a sign as well as a colour (done green and running blue differ little in contrast).
+const SIGN = { started: "▶ ", completed: "✓ ", failed: "✗ ", rejected: "✗ ", interrupted: "⏸ ", skipped: "– " };
 const NODE_W = 132, NODE_H = 34, GAP_X = 36, GAP_Y = 30, PAD = 12, PER_ROW = 4;
 
 function el(name, attrs = {}, parent) {
@@ -63,9 +67,10 @@ export class PlanGraph {
         transform: `translate(${pos[i][0] - NODE_W / 2} ${pos[i][1] - NODE_H / 2})` }, svg);
       el("rect", { width: NODE_W, height: NODE_H, rx: 6 }, g);
       const t = el("text", { x: NODE_W / 2, y: NODE_H / 2 }, g);
-      t.textContent = s.api;
+      t.textContent = shortWords(s);
+      g.dataset.label = t.textContent;
       const title = el("title", {}, g);
-      title.textContent = `${i + 1}. ${s.api}(${Object.entries(s.args || {}).map(([k, v]) => `${k}=${v}`).join(", ")})`;
+      title.textContent = `${i + 1}. ${callText(s)}`;
       return g;
     });
   }
@@ -75,6 +80,7 @@ export class PlanGraph {
     const node = this.nodes[index];
     if (!node) return;
     node.setAttribute("data-status", status);
+    node.querySelector("text").textContent = `${SIGN[status] || ""}${node.dataset.label}`;
     for (const n of this.nodes) n.classList.remove("running");
     if (status === "started") node.classList.add("running");
   }

@@ -6,6 +6,7 @@ import { ForcePlot } from "./forceplot.js";
 import { drawFrame, LiveFrame } from "./frames.js";
 import { PlanGraph } from "./graph.js";
 import { Mic } from "./mic.js";
+import { callText, departmentWords, intentWords, organWords, stepWords } from "./words.js";
 
 const $ = (id) => document.getElementById(id);
 const STATUS_POLL_MS = 2000;
@@ -14,7 +15,6 @@ const FINAL = new Set(["completed", "failed", "interrupted", "estop", "skipped",
 //: Controls that act at once from free text or voice: they stop or ease the probe. Anything that starts or
 //: presses harder waits for a person's "yes" (docs/console.md, "Nothing moves without a yes").
 const STOP_DIRECTION = new Set(["interrupt", "decrease_force", "estop"]);
-const words = (id) => String(id).replaceAll("_", " ");
 
 const state = { robot: null, plan: null, session: null, events: null, lastTcp: null, segFrameId: null,
   segOutline: null, segOrgan: null, latched: false, pending: null, defaultRobot: "robot-1" };
@@ -72,11 +72,20 @@ function onConfirm(yes) {
 /** The plan in words: organ and side, probe, where the report goes. */
 function describePlan(plan) {
   const args = Object.assign({}, ...plan.steps.map((s) => s.args));
-  const organ = args.organ ? `${args.side && args.side !== "none" ? `${words(args.side)} ` : ""}${words(args.organ)}` : null;
-  const parts = [organ ? `Scan the ${organ}` : `Run ${plan.steps.length} steps`];
+  const parts = [args.organ ? `Scan the ${organWords(args)}` : `Run ${plan.steps.length} steps`];
   if (args.probe) parts.push(`with the ${args.probe} probe`);
-  if (args.department) parts.push(`and report to ${words(args.department)}`);
+  if (args.department) parts.push(`and report to ${departmentWords(args.department)}`);
   return parts.join(" ");
+}
+
+/** Text for people, and beside it (shown with "Details") the same thing as an engineer reads it. */
+function withDetail(plain, detail) {
+  const span = document.createElement("span");
+  span.className = "eng";
+  span.textContent = ` ${detail}`;
+  const frag = document.createDocumentFragment();
+  frag.append(plain, span);
+  return frag;
 }
 
 // ------------------------------------------------------------------ status banner
@@ -183,8 +192,9 @@ function logout(message) {
 function showRoute(out) {
   const conf = Math.max(...Object.values(out.scores || { x: 0 }));
   $("route").hidden = false;
-  $("route-intent").textContent = out.intent;
-  $("route-confidence").textContent = `confidence ${(100 * conf).toFixed(0)}%`;
+  $("route-intent").textContent = intentWords(out.intent);
+  $("route-intent").dataset.intent = out.intent;
+  $("route-confidence").textContent = `(sure: ${(100 * conf).toFixed(0)}%)`;
   $("route-confidence").dataset.value = conf.toFixed(3);
   $("route-method").textContent = `(${out.route_method || out.method})`;
   $("route-bar").style.width = `${(100 * conf).toFixed(0)}%`;
@@ -204,11 +214,12 @@ function showPlan(plan) {
   graph.draw(plan.steps, plan.edges);
   $("plan-steps").replaceChildren(...plan.steps.map((s) => {
     const li = document.createElement("li");
-    li.textContent = `${s.api}(${Object.entries(s.args).map(([k, v]) => `${k}=${v}`).join(", ")})`;
+    li.append(withDetail(stepWords(s), callText(s)));
     return li;
   }));
-  $("plan-verdict").textContent = plan.valid ? `valid on the graph · ${plan.planner}`
-    : `REJECTED: ${plan.violations.map((v) => v.message).join("; ")}`;
+  $("plan-verdict").replaceChildren(plan.valid
+    ? withDetail("checked: every step is one the robot allows", `(valid on the graph · ${plan.planner})`)
+    : `Cannot run: ${plan.violations.map((v) => v.message).join("; ")}`);
   updateRun();
 }
 
@@ -325,7 +336,8 @@ function onStep(ev) {
   if (ev.api === "segment_organ" && ev.status === "completed" && ev.result.contour) {
     state.segFrameId = ev.result.frame_id; state.segOutline = ev.result.contour; state.segOrgan = ev.result.organ;
     live.setOverlay(ev.result.contour, `${ev.result.organ} · Dice ${ev.result.dice}`, ev.step_index);
-    $("overlay-organ").textContent = `${ev.result.organ} (Dice ${ev.result.dice}, ${ev.result.area_mm2} mm²)`;
+    $("overlay-organ").replaceChildren(withDetail(`${organWords({ organ: ev.result.organ })} outlined (${ev.result.area_mm2} mm²)`,
+      `(Dice ${ev.result.dice} against the simulator's truth)`));
   }
 }
 
@@ -422,6 +434,7 @@ async function start() {
   // A spoken request goes into the box and is planned at once: stops act, anything that moves asks first.
   new Mic($("mic"), { onText: (t) => { $("request-text").value = t; submit(t); }, onError: showError });
   $("estop").addEventListener("click", estop);
+  $("details-toggle").addEventListener("change", (e) => document.body.classList.toggle("details", e.target.checked));
   let config = { default_robot_id: "robot-1" };
   try { config = await api("/console/config.json"); } catch (err) { showError(err.message); }
   state.defaultRobot = config.default_robot_id;
