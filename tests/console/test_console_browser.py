@@ -9,6 +9,7 @@ must be able to read (a bad token, a robot that is offline). Screenshots go to a
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import socket
@@ -105,6 +106,8 @@ def stack(redis_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[
     """The server (a thread) and the agent on the sim (a process), under a prefix of their own."""
     prefix = f"uspilot-test-console-{uuid4().hex[:8]}"
     token, spec = new_token("console-operator", "operator")
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    (ARTIFACTS / "axe.jsonl").unlink(missing_ok=True)  # this run's findings only
     tmp = tmp_path_factory.mktemp("console")
     agent_log = tmp / "agent.log"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "USPILOT_AGENT_EXAM__OUTPUT_DIR":
@@ -194,6 +197,25 @@ def plan_and_run(page, what: str) -> None:  # type: ignore[no-untyped-def]
     page.click("#confirm-yes")
 
 
+AXE_JS = ROOT / "tests" / "console" / "a11y" / "node_modules" / "axe-core" / "axe.min.js"
+#: axe-core impacts that fail a test (WCAG A/AA rules; "moderate" and "minor" are recorded, not failed).
+AXE_FAILING = {"serious", "critical"}
+
+
+def accessible(page, where: str) -> None:  # type: ignore[no-untyped-def]
+    """axe-core (injected from the test-only npm package, nothing fetched) finds no serious or critical
+    violation on the screen as it is now; every finding is kept in artifacts/console/axe.jsonl."""
+    if not AXE_JS.is_file():
+        pytest.fail(f"axe-core is not installed at {AXE_JS}: run `bash scripts/system_deps.sh`")
+    page.add_script_tag(path=str(AXE_JS))
+    found = page.evaluate("""async () => (await axe.run(document, {resultTypes: ['violations']})).violations
+        .map(v => ({id: v.id, impact: v.impact, help: v.help, nodes: v.nodes.map(n => n.target.join(' '))}))""")
+    with (ARTIFACTS / "axe.jsonl").open("a") as out:
+        out.write(json.dumps({"where": where, "violations": found}) + "\n")
+    failing = [v for v in found if v["impact"] in AXE_FAILING]
+    assert not failing, f"accessibility violations ({where}): {failing}"
+
+
 #: True when the e-stop is wholly inside the viewport and is the element under its own centre (nothing covers it).
 ESTOP_IN_REACH = """(() => { const b = document.getElementById('estop'); const r = b.getBoundingClientRect();
   const inside = r.top >= 0 && r.left >= 0 && r.bottom <= innerHeight && r.right <= innerWidth && r.height > 30;
@@ -257,6 +279,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert "valid on the graph" in page.inner_text("#plan-verdict")
     shot(page, "1-plan-details")
     page.uncheck("#details-toggle")
+    accessible(page, "a plan on screen")
     shot(page, "1-plan")
 
     # Run it: nothing moves on the press alone; the plan is put in words and waits for a yes.
@@ -265,6 +288,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert "thyroid" in page.inner_text("#confirm-text") and "patient ready" in page.inner_text("#confirm-text")
     time.sleep(1.0)
     assert page.inner_text("#session-status") == "none", "a session started before the yes"
+    accessible(page, "asking before the run")
     shot(page, "1b-confirm-run")
     # Yes: the running step is highlighted live and the force plot moves against the set-point.
     page.click("#confirm-yes")
@@ -280,6 +304,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     fps = float(page.get_attribute("#plot-fps", "data-value") or 0)
     assert fps >= 20, f"the force plot redraws at {fps:.0f} frames/s"
     assert_estop_in_reach(page, "while scanning")
+    accessible(page, "scanning")
     assert page.is_disabled("#execute"), "Run is offered again while the scan runs"
     shot(page, "2-scanning")
 
@@ -320,6 +345,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     wait_js(page, "document.getElementById('us-frame').dataset.overlay === 'true'", "the segmentation outline")
     assert "outlined" in page.inner_text("#overlay-organ") and "Dice" in page.text_content("#overlay-organ")
     page.locator("#report-panel").scroll_into_view_if_needed()
+    accessible(page, "the report")
     shot(page, "4-report")
 
 
@@ -426,6 +452,7 @@ def test_nothing_moves_from_free_text_without_a_yes(stack: Stack, playwright, re
         assert "Resume" in page.inner_text("#confirm-text"), page.inner_text("#confirm-text")
         assert page.evaluate("document.activeElement.id") == "confirm-yes"
         assert_estop_in_reach(page, "asking to resume")
+        accessible(page, "asking to resume")
         shot(page, "8-confirm-resume")
         assert sent() == [], "a resume was sent before the yes"
         page.click("#confirm-no")
@@ -468,6 +495,7 @@ def test_the_estop_is_in_reach_and_works_before_log_in(stack: Stack, playwright,
         page.wait_for_selector("body[data-ready='true']")
         assert page.locator("#login").is_visible() and page.locator("#app").is_hidden()
         assert_estop_in_reach(page, f"before log-in at {width}x{height}")
+        accessible(page, f"the log-in at {width}x{height}")
         page.focus("#estop")
         ring = page.evaluate("getComputedStyle(document.getElementById('estop')).outlineWidth")
         assert float(ring.removesuffix("px")) >= 3, f"the e-stop's focus ring is {ring}"
@@ -514,6 +542,7 @@ def test_a_latched_robot_shows_what_happened_and_how_to_recover(stack: Stack, pl
             time.sleep(2.5)  # past a status poll
             assert page.is_disabled("#execute"), "Run is offered while the robot is latched"
             assert_estop_in_reach(page, "latched")
+            accessible(page, "the stop panel")
             shot(page, "11-latched")
             r.delete(names.latch)
             wait_js(page, "document.getElementById('stop-panel').hidden && !document.getElementById('execute').disabled",
