@@ -15,6 +15,8 @@ const FINAL = new Set(["completed", "failed", "interrupted", "estop", "skipped",
 //: Controls that act at once from free text or voice: they stop or ease the probe. Anything that starts or
 //: presses harder waits for a person's "yes" (docs/console.md, "Nothing moves without a yes").
 const STOP_DIRECTION = new Set(["interrupt", "decrease_force", "estop"]);
+//: Below this router confidence the question before a run says the reading was unsure.
+const UNSURE_ROUTE = 0.8;
 
 const state = { robot: null, plan: null, session: null, events: null, lastTcp: null, segFrameId: null,
   segOutline: null, segOrgan: null, latched: false, pending: null, defaultRobot: "robot-1" };
@@ -32,7 +34,11 @@ function log(text) {
 
 function pill(id, text, st) { const p = $(id); p.textContent = text; p.dataset.state = st; }
 
+/** The controls a pressed button's focus moves to when it disables itself (focus never falls to the top). */
+const FOCUS_NEXT = ["continue", "interrupt", "request-text"];
+
 function setSession(status) {
+  const focused = document.activeElement;
   const s = $("session-status");
   s.textContent = status; s.dataset.status = status;
   const active = state.session && !FINAL.has(status);
@@ -40,6 +46,7 @@ function setSession(status) {
   $("continue").disabled = !active || status !== "paused";
   $("force-up").disabled = !active; $("force-down").disabled = !active;
   updateRun();
+  if (focused && focused.disabled) FOCUS_NEXT.map($).find((el) => !el.disabled)?.focus();
 }
 
 function sessionActive() { return Boolean(state.session) && !FINAL.has($("session-status").dataset.status); }
@@ -284,6 +291,7 @@ async function submit(text) {
     showError(err.message);
   } finally {
     $("send").disabled = false;
+    if (document.activeElement === document.body) $("request-text").focus();
   }
 }
 
@@ -291,8 +299,10 @@ async function submit(text) {
 function askToRun() {
   if (!state.plan) return;
   const plan = state.plan;
+  const sure = Number($("route-confidence").dataset.value || 1);
+  const doubt = sure < UNSURE_ROUTE ? `I was only ${(100 * sure).toFixed(0)} % sure this was a request to scan: read the steps first. ` : "";
   confirmThen(`${describePlan(plan)} on ${state.robot}. Is the patient ready?`,
-    "Lying in position, gel on the skin, told the probe will touch them. The robot starts when you press Yes.",
+    `${doubt}Lying in position, gel on the skin, told the probe will touch them. The robot starts when you press Yes.`,
     "Yes, start the scan", execute);
 }
 
