@@ -1,17 +1,20 @@
-// The live force plot: pressing force and its set-point against robot time, on a canvas redrawn every
-// animation frame. Samples arrive a few times a second in bunches (50 Hz of robot time); the time axis
+// The live force plot: pressing force and its set-point against robot time, labelled in wall-clock time
+// (what a person at the bedside reads), on a canvas redrawn every animation frame. Samples arrive a few times a second in bunches (50 Hz of robot time); the time axis
 // advances smoothly between bunches by following the wall clock, never ahead of the newest sample by
 // more than LEAD_S, so the trace scrolls instead of jumping.
 
 const WINDOW_S = 12;     // seconds of robot time on screen
 const LEAD_S = 0.5;      // how far the axis may run ahead of the newest sample
 const MAX_POINTS = 4000; // kept in memory (80 s at 50 Hz)
+const OFFSET_BATCHES = 20; // wall minus robot time: the smallest of the last few batches (the least delayed)
+const TICK_S = 3;        // seconds between time labels
 
 export class ForcePlot {
   constructor(canvas, { onFps } = {}) {
     this.canvas = canvas;
     this.ctx = canvas.getContext("2d");
     this.points = [];    // [t, force, setpoint]
+    this.offsets = [];   // wall-clock seconds minus robot seconds, one per batch
     this.lastT = null;   // newest sample's robot time
     this.lastWall = 0;   // wall clock (ms) when it arrived
     this.frames = 0;
@@ -23,7 +26,7 @@ export class ForcePlot {
     requestAnimationFrame(loop);
   }
 
-  reset() { this.points = []; this.lastT = null; }
+  reset() { this.points = []; this.lastT = null; this.offsets = []; }
 
   /** Append samples ([t, force_n, setpoint_n], oldest first). */
   add(samples) {
@@ -35,6 +38,8 @@ export class ForcePlot {
     if (this.points.length) {
       this.lastT = this.points[this.points.length - 1][0];
       this.lastWall = performance.now();
+      this.offsets.push(Date.now() / 1000 - this.lastT);
+      if (this.offsets.length > OFFSET_BATCHES) this.offsets.shift();
     }
   }
 
@@ -58,12 +63,16 @@ export class ForcePlot {
     const fmin = Math.min(0, ...visible.map((p) => p[1]));
     const x = (t) => left + ((t - t0) / WINDOW_S) * (w - left - right);
     const y = (f) => top + (1 - (f - fmin) / (fmax - fmin)) * (h - top - bottom);
-    ctx.strokeStyle = "#30363d"; ctx.fillStyle = "#8b949e"; ctx.lineWidth = 1; ctx.font = "11px system-ui";
+    ctx.strokeStyle = "#30363d"; ctx.fillStyle = "#8b949e"; ctx.lineWidth = 1; ctx.font = "13px system-ui";
     for (let f = 0; f <= fmax; f += fmax > 16 ? 5 : 2) {
       ctx.beginPath(); ctx.moveTo(left, y(f)); ctx.lineTo(w - right, y(f)); ctx.stroke();
       ctx.fillText(`${f}`, 6, y(f) + 4);
     }
-    for (let t = Math.ceil(t0); t <= t1; t += 2) ctx.fillText(`${t}s`, x(t) - 8, h - 5);
+    const offset = this.offsets.length ? Math.min(...this.offsets) : null;
+    for (let t = Math.ceil(t0 / TICK_S) * TICK_S; t <= t1; t += TICK_S) {
+      const label = offset === null ? `${t}s` : new Date((t + offset) * 1000).toLocaleTimeString([], { hour12: false });
+      ctx.fillText(label, x(t) - (offset === null ? 8 : 26), h - 5);
+    }
     const line = (idx, colour, width, dash) => {
       ctx.strokeStyle = colour; ctx.lineWidth = width; ctx.setLineDash(dash); ctx.beginPath();
       visible.forEach((p, i) => (i ? ctx.lineTo(x(p[0]), y(p[idx])) : ctx.moveTo(x(p[0]), y(p[idx]))));
