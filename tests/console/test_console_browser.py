@@ -318,6 +318,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert page.get_attribute("#plan-graph .node[data-api='execute_robot']", "data-status") == "started"
     assert page.is_enabled("#continue") and not page.is_enabled("#interrupt")
     assert page.evaluate("document.activeElement.id") == "continue", "focus fell off the pressed Interrupt"
+    assert page.is_disabled("#force-up") and page.is_enabled("#force-down"), "press harder offered while paused"
     shot(page, "3-interrupted")
 
     # A reload mid-scan: the page finds the robot's session again, still paused, its graph caught up.

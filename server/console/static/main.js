@@ -44,7 +44,9 @@ function setSession(status) {
   const active = state.session && !FINAL.has(status);
   $("interrupt").disabled = !active || status === "paused";
   $("continue").disabled = !active || status !== "paused";
-  $("force-up").disabled = !active; $("force-down").disabled = !active;
+  // Pressing harder on a held probe surprises the patient and the screen says "paused": resume first.
+  // Easing off stays open while paused (the safe direction).
+  $("force-up").disabled = !active || status === "paused"; $("force-down").disabled = !active;
   updateRun();
   if (focused && focused.disabled) FOCUS_NEXT.map($).find((el) => !el.disabled)?.focus();
 }
