@@ -148,7 +148,7 @@ class Services:
     def _checked_beside(self, text: str, work: Callable[[], _T]) -> tuple[bool, float, _T]:
         """The emergency check of ``text`` and ``work()`` (the router's part of the request), together.
 
-        The check costs about one sentence vector (~15 ms on a 2-core AVX2 EPYC) and the router one model
+        The check costs about one sentence vector (15-30 ms on the 2-core AVX2 EPYCs) and the router one model
         forward; run one after the other they exceed /route's 30 ms budget. The check therefore runs on a
         side thread while ``work`` runs here (torch and the n-gram model release the GIL in their kernels),
         and the request waits for both: the verdict is always read before anything is returned, so the
