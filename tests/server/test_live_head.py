@@ -85,7 +85,7 @@ def test_routing_and_live_check_share_one_forward(services: Services, head: Live
     cache = FeatureCache()
     router = HiddenStateRouter(counting, services.router.checkpoint, cache=cache)  # type: ignore[arg-type]
     live = LiveCommandHead(counting, head.checkpoint, cache=cache)  # type: ignore[arg-type]
-    fresh = Services(**{**services.__dict__, "router": router, "live_head": live})
+    fresh = dataclasses.replace(services, router=router, live_head=live)
     fresh.plan("ouch, that hurts")
     assert counting.hidden_calls == 1
     fresh.plan("What does a hypoechoic thyroid nodule mean?")  # the qa path: live check + route
@@ -192,7 +192,7 @@ def test_route_agrees_with_plan_on_a_live_command(services: Services) -> None:
     # A router that abstains on everything: the head alone turns a live command into a robot route.
     strict = HiddenStateRouter(services.llm, dataclasses.replace(services.router.checkpoint, threshold=1.01),
                                cache=services.router.cache)
-    abstaining = Services(**{**services.__dict__, "router": strict})
+    abstaining = dataclasses.replace(services, router=strict)
     routed = abstaining.route("that hurts")
     assert routed.intent.value == "robot" and routed.method == "hidden-state-mlp+live-head-mlp"
     assert abstaining.plan("that hurts").route.intent.value == "robot"

@@ -48,7 +48,7 @@ def test_abstains_below_the_calibrated_confidence(router: HiddenStateRouter, ser
     strict = HiddenStateRouter(services.llm, dataclasses.replace(router.checkpoint, threshold=1.01))
     result = strict.route("Scan the patient's liver and send the report to hepatology.")
     assert result.intent == Intent.unsure and result.adapter is None
-    plan = Services(**{**services.__dict__, "router": strict}).plan("Scan the patient's liver.")
+    plan = dataclasses.replace(services, router=strict).plan("Scan the patient's liver.")
     assert plan.route.intent == Intent.unsure and plan.plan.steps == []
 
 
