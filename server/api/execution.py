@@ -15,7 +15,14 @@ from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import StreamingResponse
 
 from server.api.deps import ANONYMOUS_STOPPER, AuditDep, OperatorDep, StopperDep, StreamViewerDep, ViewerDep
-from server.api.schemas import ControlRequest, ControlResponse, EstopRequest, ExecuteRequest, SessionResponse, SessionState
+from server.api.schemas import (
+    ControlRequest,
+    ControlResponse,
+    EstopRequest,
+    ExecuteRequest,
+    SessionResponse,
+    SessionState,
+)
 from server.execution.link import (
     RobotLatchedError,
     RobotLink,
