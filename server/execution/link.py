@@ -133,15 +133,19 @@ class RobotLink:
             await tx.execute()
         return session
 
+    async def last_heartbeat(self, names: StreamNames) -> HeartbeatEnvelope | None:
+        """The robot agent's newest heartbeat, None if it never sent one (or it does not decode)."""
+        last = await self.redis.xrevrange(names.heartbeat, count=1)
+        env = _decode(last[0][1]) if last else None
+        return env if isinstance(env, HeartbeatEnvelope) else None
+
+    @staticmethod
+    def heartbeat_age(beat: HeartbeatEnvelope | None) -> float | None:
+        return None if beat is None else max(0.0, time.time() - beat.sent_at.timestamp())
+
     async def heartbeat_age_s(self, names: StreamNames) -> float | None:
         """Seconds since the robot agent's last heartbeat, None if it never sent one."""
-        last = await self.redis.xrevrange(names.heartbeat, count=1)
-        if not last:
-            return None
-        env = _decode(last[0][1])
-        if env is None:
-            return None
-        return max(0.0, time.time() - env.sent_at.timestamp())
+        return self.heartbeat_age(await self.last_heartbeat(names))
 
     async def require_online(self, names: StreamNames) -> None:
         age = await self.heartbeat_age_s(names)
@@ -154,12 +158,6 @@ class RobotLink:
         """The id of the last session sent to the robot (None: none within the session TTL)."""
         raw = await self.redis.get(self._latest_session_key(names.robot_id))
         return raw.decode() if isinstance(raw, bytes) else raw
-
-    async def agent_state(self, names: StreamNames) -> str | None:
-        """What the agent's last heartbeat said it was doing: idle, busy, held (interrupted) or estop."""
-        last = await self.redis.xrevrange(names.heartbeat, count=1)
-        env = _decode(last[0][1]) if last else None
-        return env.state if isinstance(env, HeartbeatEnvelope) else None
 
     async def session(self, session_id: str) -> Session:
         raw = await self.redis.hgetall(self._session_key(session_id))

@@ -111,11 +111,12 @@ async def robot_status(link: RobotLink, robot_id: str | None) -> dict[str, Any]:
     """Online (a heartbeat within the limit), the heartbeat's age, the e-stop latch, what the agent says it is
     doing, and the robot's latest session (a console that reloads reconnects to it), for the banner."""
     names = link.names(robot_id)
-    age = await link.heartbeat_age_s(names)
+    beat = await link.last_heartbeat(names)
+    age = link.heartbeat_age(beat)
     latch = await link.redis.get(names.latch)
     return {"robot_id": names.robot_id, "online": age is not None and age <= link.settings.heartbeat_max_age_s,
             "heartbeat_age_s": None if age is None else round(age, 2),
             "estop_latched": latch is not None,
             "estop_reason": describe_latch(latch) if latch is not None else None,
-            "agent_state": await link.agent_state(names),
+            "agent_state": beat.state if beat is not None else None,
             "latest_session_id": await link.latest_session_id(names)}
