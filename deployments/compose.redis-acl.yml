@@ -11,7 +11,8 @@
 #   default         no password, may only PING (the healthcheck); everything else is refused (NOPERM)
 #   uspilot-server  the server: keys and channels under uspilot:*, every command but @dangerous
 #   uspilot-agent   the robot agent: the same rights (it reads commands and writes events, telemetry,
-#                   frames, heartbeats, reports and the e-stop latch, all under uspilot:*)
+#                   frames, heartbeats, report drafts and the e-stop latch, all under uspilot:*;
+#                   signed reports go to the departments from the server)
 # Both need the key prefix to stay the default `uspilot` (USPILOT_REDIS_PREFIX,
 # USPILOT_AGENT_DAEMON__STREAM_PREFIX); change the ~uspilot:* patterns with it.
 #

@@ -1,4 +1,8 @@
-"""Reports to department streams: the :class:`~robot_agent.skills.context.ReportSink` over Redis."""
+"""Report drafts on the robot's draft stream: the :class:`~robot_agent.skills.context.ReportSink` over Redis.
+
+The agent never writes to a department's stream: a report goes there only when an operator has read the
+draft and signed it on the server, which adds the patient and the signer (docs/safety.md, H21).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +10,7 @@ import redis
 
 from shared.streams import ReportEnvelope, StreamNames, encode_entry
 
-#: Reports are records a department reads; keep plenty, but bounded.
+#: Drafts wait for a signature for at most a session's lifetime; keep plenty, but bounded.
 REPORTS_MAXLEN = 10_000
 
 
@@ -15,6 +19,6 @@ class RedisReportSink:
         self.client, self.names, self.maxlen = client, names, maxlen
 
     def publish_report(self, report: ReportEnvelope) -> str:
-        entry = self.client.xadd(self.names.reports(report.department), encode_entry(report),
+        entry = self.client.xadd(self.names.report_drafts, encode_entry(report),
                                  maxlen=self.maxlen, approximate=True)
         return entry.decode() if isinstance(entry, bytes) else str(entry)

@@ -132,6 +132,11 @@ class SimRunner:
             log.error("protective stop during safe stop: %s", exc.reason)
 
     @property
+    def exam_setpoint_n(self) -> float:
+        """The pressing set-point every exam starts at (live changes last for their exam only, H2)."""
+        return float(self.settings.admittance.default_setpoint_n)
+
+    @property
     def protective_stop(self) -> str | None:
         """The limiter's latched trip (the agent then latches the robot until an operator resets it)."""
         return self.motion.limiter.tripped

@@ -22,7 +22,6 @@ from server.security.auth import new_token
 from server.settings import get_settings
 from shared.plan import Plan
 from shared.streams import (
-    ReportEnvelope,
     StreamNames,
     TelemetryBatchEnvelope,
     decode_entry,
@@ -39,6 +38,8 @@ SAMPLES: tuple[tuple[str, str], ...] = (
 _STARTUP_S = 300.0  # the first run dequantises the GGUF model (~20 s on 2 cores), later ones take seconds
 #: The simulated robot the demo drives; its streams live under their own prefix so nothing else is touched.
 DEMO_ROBOT = "demo-robot"
+#: A made-up patient for the demo's exam (the project holds no patient data).
+DEMO_PATIENT = {"patient_id": "DEMO-0001", "display_name": "Demo Patient", "exam": "demo ultrasound"}
 _SCAN_TIMEOUT_S = 600.0
 _AGENT_START_S = 120.0
 #: Above this pressing force the probe counts as on the skin in the plot (inertia of the probe head
@@ -138,7 +139,8 @@ def _execute(console: Console, client: httpx.Client, r: redis.Redis, names: Stre
     """
     deadline = time.monotonic() + _AGENT_START_S
     while True:  # the agent needs a few seconds to load the cell; until its first heartbeat: 503
-        resp = client.post("/execute", json={"plan_id": response["plan_id"], "robot_id": names.robot_id})
+        resp = client.post("/execute", json={"plan_id": response["plan_id"], "robot_id": names.robot_id,
+                                             "patient": DEMO_PATIENT})
         if resp.status_code != 503 or time.monotonic() > deadline:
             break
         time.sleep(0.5)
@@ -171,7 +173,7 @@ def _execute(console: Console, client: httpx.Client, r: redis.Redis, names: Stre
         return False
     plan = Plan(plan_id=response["plan_id"], request=response.get("request", ""), graph_id=response["graph_id"],
                 steps=response["steps"], edges=[tuple(e) for e in response["edges"]], planner=response["planner"])
-    _show_report(console, r, names, plan, out)
+    _show_report(console, client, r, names, plan, session["session_id"], out)
     _show_audit(console, r, names.prefix, session["session_id"], since_ms=since_ms)
     return ok and final["status"] == "completed"
 
@@ -199,20 +201,24 @@ def _brief(result: dict) -> str:
     return str(picked) if picked else ""
 
 
-def _show_report(console: Console, r: redis.Redis, names: StreamNames, plan: Plan, out: Path) -> None:
-    """The department's report for this plan, and the force-vs-time plot from the telemetry stream."""
+def _show_report(console: Console, client: httpx.Client, r: redis.Redis, names: StreamNames, plan: Plan,
+                 session_id: str, out: Path) -> None:
+    """The session's draft report signed by the demo's operator (only a signature sends it to the
+    department), and the force-vs-time plot from the telemetry stream."""
     import numpy as np
 
     from robot_agent.plots import plot_force_series
 
-    for step in plan.steps:
-        if step.api == "publish_report":
-            for _id, fields in r.xrange(names.reports(step.args["department"])):
-                rep = decode_entry(fields)
-                if isinstance(rep, ReportEnvelope) and rep.plan_id == plan.plan_id:
-                    force = rep.force.model_dump() if rep.force else {}
-                    console.print(Panel("\n".join(rep.findings) + f"\nforce: {force}",
-                                        title=f"report to {rep.department}", expand=False))
+    if any(step.api == "publish_report" for step in plan.steps):
+        resp = client.post(f"/sessions/{session_id}/report/sign", json={"note": "Signed by the demo script."})
+        if resp.status_code != 200:
+            console.print(f"[red]the report was not signed: {resp.status_code} {resp.json().get('detail')}[/]")
+        else:
+            rep = resp.json()
+            force = rep["force"] or {}
+            console.print(Panel("\n".join(rep["findings"] + rep["events"]) + f"\nforce: {force}\n"
+                                f"patient {rep['patient']['patient_id']}, signed by {rep['signed_by']}",
+                                title=f"report signed and sent to {rep['department']}", expand=False))
     samples = [s for _id, fields in r.xrange(names.telemetry)
                for env in [decode_entry(fields)] if isinstance(env, TelemetryBatchEnvelope)
                and env.plan_id == plan.plan_id for s in env.samples]

@@ -124,15 +124,22 @@ class StreamNames:
         cleared only by an operator's audited reset; while it exists the agent refuses every command."""
         return self._key("estop")
 
+    @property
+    def report_drafts(self) -> str:
+        """Reports as the agent drafts them (ReportEnvelope, status "draft"): nothing reaches a department
+        until an operator has read and signed the draft on the server (docs/safety.md, H21)."""
+        return self._key("report_drafts")
+
     def reports(self, department: str) -> str:
-        """Examination reports (ReportEnvelope) for one hospital department; shared by all robots."""
+        """Signed examination reports (ReportEnvelope, status "signed") for one hospital department; shared
+        by all robots, written only by the server when an operator signs a draft."""
         return f"{self.prefix}:reports:{_check_id('department', department)}"
 
     def all(self) -> tuple[str, ...]:
         """Every per-robot key of this robot, e.g. to trim or delete them together."""
         return (
             self.commands, self.control, self.emergency, self.events, self.telemetry, self.heartbeat,
-            self.server_heartbeat, self.audit, self.frames, self.done, self.latch,
+            self.server_heartbeat, self.audit, self.frames, self.done, self.latch, self.report_drafts,
         )
 
 
@@ -252,8 +259,37 @@ class ForceSummary(BaseModel):
     in_contact_s: float = Field(ge=0)
 
 
+#: A patient's identifier as the clinic writes it (an MRN, an accession number): no spaces or markup.
+PATIENT_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.\-/]{0,63}$"
+
+
+class PatientRef(BaseModel):
+    """Who an examination is for, as the operator entered or chose it before the run: an identifier and a
+    display name. The project ships no patient data; a test uses made-up ones."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", str_strip_whitespace=True)
+
+    patient_id: str = Field(pattern=PATIENT_ID_PATTERN, description="the clinic's identifier (MRN, accession)")
+    display_name: str = Field(min_length=1, max_length=120, description="the name the operator reads back")
+    exam: str = Field(default="", max_length=200, description="what was ordered, in the clinic's words")
+
+    @field_validator("display_name", "exam")
+    @classmethod
+    def _printable(cls, text: str) -> str:
+        if any(not ch.isprintable() for ch in text):
+            raise ValueError("use printable characters only (no control characters or line breaks)")
+        return text
+
+
+ReportStatus = Literal["draft", "signed"]
+
+
 class ReportEnvelope(_EnvelopeBase):
-    """An examination report, published to a department's stream by ``publish_report``."""
+    """An examination report. ``publish_report`` writes it as a *draft* to the robot's draft stream; only
+    an operator's signature on the server sends it, with the patient and the signer, to the department.
+
+    ``events`` says what happened during the exam in plain sentences (pauses, force changes, stops), so a
+    reader of the report knows the images were taken under changed conditions."""
 
     kind: Literal["report"] = "report"
     report_id: str = Field(default_factory=lambda: uuid4().hex, min_length=1)
@@ -261,9 +297,22 @@ class ReportEnvelope(_EnvelopeBase):
     department: str
     organ: str | None = None
     findings: list[str] = Field(default_factory=list)
+    events: list[str] = Field(default_factory=list)
     measurements: dict[str, float] = Field(default_factory=dict)
     key_frame_ids: list[str] = Field(default_factory=list)
     force: ForceSummary | None = None
+    status: ReportStatus = "draft"
+    patient: PatientRef | None = None
+    session_id: str | None = None
+    signed_by: str | None = None
+    signed_at: AwareDatetime | None = None
+    operator_note: str = Field(default="", max_length=2000)
+
+    @model_validator(mode="after")
+    def _signed_has_signer(self) -> ReportEnvelope:
+        if self.status == "signed" and (self.signed_by is None or self.signed_at is None or self.patient is None):
+            raise ValueError("a signed report names its signer, the time of signing and the patient")
+        return self
 
 
 class HeartbeatEnvelope(_EnvelopeBase):
@@ -273,6 +322,9 @@ class HeartbeatEnvelope(_EnvelopeBase):
     source: Literal["server", "agent"]
     seq: int = Field(ge=0)
     state: str = "ok"
+    #: The pressing set-point (N) every new exam starts at (agent beats of a force-controlled runner), so a
+    #: console can say it before Run; live changes during an exam do not change it.
+    exam_setpoint_n: float | None = Field(default=None, gt=0)
 
 
 StepStatus = Literal["accepted", "started", "completed", "failed", "interrupted", "skipped", "rejected"]

@@ -1,7 +1,8 @@
 """The wire-contract version, in a module of its own so every other module can import it without cycles."""
 
 # Bump on any incompatible change to a model in `shared`: both ends refuse entries of another version.
-SCHEMA_VERSION: int = 1
+#: 2: reports are drafts until an operator signs them (ReportEnvelope status, patient, signer, events).
+SCHEMA_VERSION: int = 2
 
 
 def check_schema_version(version: int) -> int:

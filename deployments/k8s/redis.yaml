@@ -5,7 +5,7 @@
 #   default          no password, may only PING (the probes below); anything else is NOPERM
 #   server user      keys and channels under uspilot:*, every command but @dangerous (no FLUSHALL,
 #                    KEYS, CONFIG, DEBUG, SHUTDOWN, ...)
-#   agent user       the same rights: commands, events, telemetry, frames, heartbeats, reports and the
+#   agent user       the same rights: commands, events, telemetry, frames, heartbeats, report drafts and the
 #                    e-stop latch all live under uspilot:*
 # The ~uspilot:* patterns follow the default key prefix (USPILOT_REDIS_PREFIX,
 # USPILOT_AGENT_DAEMON__STREAM_PREFIX); change them together. Kubernetes expands $(VAR) in args from

@@ -229,7 +229,7 @@ class Agent:
         self.heartbeat = HeartbeatThread(
             self.r, robot_id=self.config.robot_id, stream=self.names.heartbeat,
             maxlen=self.config.maxlen.heartbeat, period_s=self.config.heartbeat_period_s, state=self._state,
-            link=self.link,
+            link=self.link, exam_setpoint_n=getattr(self.runner, "exam_setpoint_n", None),
         )
         self.heartbeat.start()
 

@@ -163,6 +163,8 @@ class ControlGuard:
         self.abort_reason: str | None = None
         self.cycles = 0
         self.applied: list[ControlEnvelope] = []  # bounded by _APPLIED_KEEP, for tests and diagnostics
+        #: This plan's controls, for its report ("paused at …, pressing force raised by 0.5 N").
+        self.plan_controls: list[ControlEnvelope] = []
 
     _APPLIED_KEEP = 100
 
@@ -171,6 +173,7 @@ class ControlGuard:
         and its operator's confirmation of skin contact (each plan is confirmed anew)."""
         self._pending_delta = 0.0
         self.contact_confirmed = False
+        self.plan_controls = []
 
     def request_abort(self, reason: str) -> None:
         """ABORT every cycle from now on (agent shutdown); not an e-stop, so nothing is latched in Redis."""
@@ -201,6 +204,8 @@ class ControlGuard:
             self._pending_delta -= float(env.delta_n or 0.0)
         self.applied.append(env)
         del self.applied[: -self._APPLIED_KEEP]
+        if len(self.plan_controls) < self._APPLIED_KEEP:
+            self.plan_controls.append(env)
         log.info("control %s applied (held=%s estopped=%s)", env.action, self.held, self.estopped)
 
     def poll(self) -> list[ControlEnvelope]:

@@ -29,8 +29,10 @@ class HeartbeatThread:
         period_s: float,
         state: Callable[[], str],
         link: LinkState,
+        exam_setpoint_n: float | None = None,
     ) -> None:
         self._r, self._robot_id, self._stream, self._maxlen = client, robot_id, stream, maxlen
+        self._exam_setpoint_n = exam_setpoint_n
         self._period_s, self._state, self._link = period_s, state, link
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -47,7 +49,8 @@ class HeartbeatThread:
 
     def beat(self) -> bool:
         """Send one beat; False (and the link marked lost) when Redis does not take it."""
-        env = HeartbeatEnvelope(robot_id=self._robot_id, source="agent", seq=self.seq, state=self._state())
+        env = HeartbeatEnvelope(robot_id=self._robot_id, source="agent", seq=self.seq, state=self._state(),
+                                exam_setpoint_n=self._exam_setpoint_n)
         try:
             self._r.xadd(self._stream, encode_entry(env), maxlen=self._maxlen, approximate=True)
         except redis.RedisError as exc:

@@ -79,6 +79,16 @@ class StepRunner(Protocol):
         ...
 
 
+class ForceRunner(StepRunner, Protocol):
+    """A force-controlled runner; the agent's heartbeat carries ``exam_setpoint_n`` so a console can say
+    before Run how hard the probe will press. Runners without force control need not have it."""
+
+    @property
+    def exam_setpoint_n(self) -> float:
+        """The pressing set-point (N) every new exam starts at."""
+        ...
+
+
 class TrippableRunner(StepRunner, Protocol):
     """A runner with its own independent limiter (the sim cell's :class:`~robot_agent.control.limits.
     SafetyLimiter`). The agent reads ``protective_stop`` after every step: a trip latches the robot's stop

@@ -134,6 +134,18 @@ def organ_by_key(key: str) -> Organ:
     raise KeyError(f"unknown organ instance {key!r}")
 
 
+def organ_words(key: str) -> str:
+    """The instance as a report says it: "left kidney", "right carotid artery", "liver", "spleen" (a side
+    only for paired organs; an unknown key is spelled out as it is)."""
+    try:
+        o = organ_by_key(key)
+    except KeyError:
+        return key.replace("_", " ")
+    paired = sum(other.name == o.name for other in ORGANS) > 1
+    name = o.name.replace("_", " ")
+    return f"{o.side} {name}" if paired else name
+
+
 def segment(name: str) -> BodySegment:
     for s in SEGMENTS:
         if s.name == name:

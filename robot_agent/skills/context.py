@@ -29,7 +29,8 @@ class MotionInterrupted(RuntimeError):
 
 
 class ReportSink(Protocol):
-    """Where ``publish_report`` sends a report: the named department's stream. Returns the entry id."""
+    """Where ``publish_report`` sends its draft (the robot's draft stream; an operator signs it on the server
+    before it reaches the department). Returns the entry id."""
 
     def publish_report(self, report: ReportEnvelope) -> str: ...
 

@@ -1,7 +1,9 @@
 """The examination report: what was found, the key frames, how the contact force behaved.
 
 It is written to the exam folder as JSON (so a run without Redis, ``uspilot sim scan``, still leaves one)
-and published to the named department's stream when the agent runs under the daemon.
+and, under the daemon, sent as a *draft* to the robot's draft stream: the department receives it only when
+an operator has read and signed it on the server (docs/safety.md, H21). The draft says what happened during
+the exam (pauses, force changes), since a reader must know the images were taken under changed conditions.
 """
 
 from __future__ import annotations
@@ -11,9 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from robot_agent.sim.anatomy import organ_words
 from robot_agent.skills.context import SkillContext
 from robot_agent.skills.state import ExamState
-from shared.streams import ForceSummary, ReportEnvelope
+from shared.streams import ControlEnvelope, ForceSummary, ReportEnvelope
+
+#: A set-point change smaller than this (N) is the controller's ramp noise, not a change to report.
+SETPOINT_CHANGE_N = 0.05
 
 
 def force_summary(state: ExamState) -> ForceSummary | None:
@@ -33,13 +39,13 @@ def findings(state: ExamState, probe: str) -> list[str]:
     out: list[str] = []
     target = state.target
     if target is not None:
-        out.append(f"Scanned the {target.organ_key.replace('_', ' ')} with the {probe} probe"
+        out.append(f"Scanned the {organ_words(target.organ_key)} with the {probe} probe"
                    + (f", patient {state.patient_position.replace('_', ' ')}" if state.patient_position else "")
                    + ".")
     seg = state.segmentation
     if seg is not None:
-        out.append(f"The {seg['organ_key'].replace('_', ' ')} was segmented (Dice {seg['dice']:.2f} against the "
-                   "simulator's truth).")
+        out.append(f"Outlined the {organ_words(seg['organ_key'])} in the image (agreement with the simulator's "
+                   f"truth: Dice {seg['dice']:.2f}).")
     for name, value in state.measurements.items():
         out.append(f"Measured {name.replace('_', ' ')}: {value:g}.")
     if state.doppler is not None:
@@ -52,6 +58,28 @@ def findings(state: ExamState, probe: str) -> list[str]:
     return out
 
 
+_CONTROL_WORDS = {"interrupt": "paused by the operator", "continue": "resumed",
+                  "estop": "emergency stop pressed"}
+
+
+def exam_events(state: ExamState, controls: list[ControlEnvelope]) -> list[str]:
+    """What happened during the exam, in order, as a reader of the report needs it: each pause and resume,
+    each force change asked for, and the pressing set-point at the start and at the end when they differ."""
+    out: list[str] = []
+    for env in controls:
+        when = f"{env.sent_at:%H:%M:%S} UTC"
+        if env.action in _CONTROL_WORDS:
+            out.append(f"{when}: {_CONTROL_WORDS[env.action]}.")
+        else:
+            way = "raised" if env.action == "increase_force" else "lowered"
+            out.append(f"{when}: pressing force {way} by {float(env.delta_n or 0.0):g} N on request.")
+    if state.force_log:
+        first, last = state.force_log[0][2], state.force_log[-1][2]
+        if abs(last - first) >= SETPOINT_CHANGE_N:
+            out.append(f"The pressing set-point went from {first:.1f} N to {last:.1f} N during the scan.")
+    return out
+
+
 def publish_report(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     department = str(args["department"])
     state = ctx.state
@@ -59,6 +87,7 @@ def publish_report(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
         robot_id=ctx.robot_id, plan_id=ctx.plan_id, department=department,
         organ=state.target.organ if state.target else None,
         findings=findings(state, ctx.world.mounted_probe),
+        events=exam_events(state, list(getattr(ctx.guard, "plan_controls", []))),
         measurements=dict(state.measurements),
         key_frame_ids=list(dict.fromkeys(state.saved_frame_ids + [k.frame_id for k in state.key_frames]))[:20],
         force=force_summary(state))
@@ -69,4 +98,4 @@ def publish_report(ctx: SkillContext, args: dict[str, Any]) -> dict[str, Any]:
     entry = ctx.reports.publish_report(report) if ctx.reports is not None else None
     state.reports.append(report.report_id)
     return {"report_id": report.report_id, "department": department, "stream_entry": entry, "file": str(path),
-            "findings": len(report.findings)}
+            "findings": len(report.findings), "status": "draft: an operator signs it before it is sent"}

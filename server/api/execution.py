@@ -34,6 +34,7 @@ from server.execution.link import (
 from server.observability.audit import AuditLog
 from server.security.auth import AuthError, Principal, check_control_role
 from shared.plan import Plan, PlanValidationError
+from shared.streams import PatientRef
 
 router = APIRouter(tags=["execution"])
 
@@ -78,10 +79,10 @@ def note_robot(request: Request, robot_id: str) -> None:
 
 
 async def start_session(request: Request, link: RobotLink, audit: AuditLog, who: Principal, plan: Plan,
-                        robot_id: str | None) -> Session:
+                        robot_id: str | None, patient: PatientRef | None = None) -> Session:
     """Publish a plan, audit it, and time the agent's acknowledgement in the background."""
     try:
-        session = await link.execute(plan, robot_id)
+        session = await link.execute(plan, robot_id, patient)
     except Exception as exc:  # mapped to a 4xx/503, or re-raised as it is
         if isinstance(exc, (PlanValidationError, RobotLatchedError, RobotOfflineError)):
             await audit.record("refused", who.name, path=request.url.path, plan_id=plan.plan_id, reason=str(exc))
@@ -89,7 +90,7 @@ async def start_session(request: Request, link: RobotLink, audit: AuditLog, who:
     note_robot(request, session.robot_id)
     await audit.record("execution", who.name, session_id=session.session_id, robot_id=session.robot_id,
                        plan_id=plan.plan_id, idempotency_key=session.idempotency_key,
-                       apis=[s.api for s in plan.steps])
+                       apis=[s.api for s in plan.steps], patient_id=patient.patient_id if patient else None)
     await audit.session_started(session.session_id)
     metrics = request.app.state.metrics
     timeout = request.app.state.settings.execution.ack_timeout_s
@@ -136,14 +137,15 @@ async def execute(body: ExecuteRequest, request: Request, link: LinkDep, who: Op
         raise robot_errors(exc) from exc
     await audit.record("approval", who.name, plan_id=plan.plan_id, via="/execute",
                        apis=[s.api for s in plan.steps])
-    return SessionResponse(**session_json(await start_session(request, link, audit, who, plan, body.robot_id)))
+    return SessionResponse(**session_json(await start_session(request, link, audit, who, plan, body.robot_id,
+                                                              body.patient)))
 
 
 @router.get("/sessions/{session_id}", response_model=SessionState, summary="A session's state and step outcomes")
 async def session_state(session_id: str, link: LinkDep, _who: ViewerDep) -> SessionState:
     try:
         session = await link.session(session_id)
-        return SessionState(**await link.state(session), plan=session.plan)
+        return SessionState(**await link.state(session), plan=session.plan, patient=session.patient)
     except Exception as exc:
         raise robot_errors(exc) from exc
 

@@ -9,7 +9,7 @@ from pydantic import BaseModel, Field, model_validator
 from server.settings import MAX_REQUEST_CHARS
 from shared.plan import Plan
 from shared.routing import Refusal, Source
-from shared.streams import ControlAction
+from shared.streams import ControlAction, PatientRef
 
 
 class TextRequest(BaseModel):
@@ -115,6 +115,8 @@ class ExecuteRequest(BaseModel):
     plan_id: str | None = Field(default=None, min_length=1, max_length=200)
     plan: Plan | None = None
     robot_id: str | None = None
+    patient: PatientRef | None = Field(default=None, description="Who the exam is for (the console asks before "
+                                       "Run); the signed report carries it.")
 
     @model_validator(mode="after")
     def _one_of(self) -> ExecuteRequest:
@@ -141,6 +143,15 @@ class SessionState(BaseModel):
     outcome: dict[str, Any] | None = None
     steps: list[StepState]
     plan: Plan | None = Field(default=None, description="The plan the session runs (a console that reloads redraws it).")
+    patient: PatientRef | None = Field(default=None, description="Who the exam is for, as given to /execute.")
+
+
+class SignReportRequest(BaseModel):
+    """An operator's signature under a session's draft report, which sends it to the department."""
+
+    note: str = Field(default="", max_length=2000, description="The operator's remark, printed with the report.")
+    patient: PatientRef | None = Field(default=None, description="Only for a session run without a patient: who "
+                                       "the report is for.")
 
 
 class ControlRequest(BaseModel):

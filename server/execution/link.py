@@ -29,6 +29,7 @@ from shared.streams import (
     ControlAction,
     ControlEnvelope,
     HeartbeatEnvelope,
+    PatientRef,
     StepEventEnvelope,
     StreamNames,
     TelemetryBatchEnvelope,
@@ -69,6 +70,8 @@ class Session:
     idempotency_key: str
     created_at: float
     plan: Plan
+    #: Who the exam is for, as the operator entered it before the run (None: the client named no one).
+    patient: PatientRef | None = None
 
 
 def live_control_action(plan: Plan) -> ControlAction | None:
@@ -108,7 +111,7 @@ class RobotLink:
             raise UnknownPlanError(plan_id)
         return Plan.model_validate_json(raw)
 
-    async def execute(self, plan: Plan, robot_id: str | None = None) -> Session:
+    async def execute(self, plan: Plan, robot_id: str | None = None, patient: PatientRef | None = None) -> Session:
         """Validate, then XADD the plan to the robot's command stream under a fresh idempotency key."""
         ensure_valid(plan, self.graph)
         names = self.names(robot_id)
@@ -119,10 +122,13 @@ class RobotLink:
                                     "must acknowledge it (uspilot agent --reset-estop --operator NAME) before it "
                                     "moves again")
         session = Session(session_id=uuid4().hex, robot_id=names.robot_id, plan_id=plan.plan_id,
-                          idempotency_key=f"{plan.plan_id}:{uuid4().hex[:8]}", created_at=time.time(), plan=plan)
+                          idempotency_key=f"{plan.plan_id}:{uuid4().hex[:8]}", created_at=time.time(), plan=plan,
+                          patient=patient)
         env = CommandEnvelope(robot_id=names.robot_id, idempotency_key=session.idempotency_key, plan=plan)
         record = {"robot_id": session.robot_id, "plan_id": session.plan_id, "created_at": str(session.created_at),
                   "idempotency_key": session.idempotency_key, "plan": plan.model_dump_json()}
+        if patient is not None:
+            record["patient"] = patient.model_dump_json()
         async with self.redis.pipeline(transaction=True) as tx:
             tx.hset(self._session_key(session.session_id), mapping=record)
             tx.expire(self._session_key(session.session_id), self.settings.session_ttl_s)
@@ -166,7 +172,8 @@ class RobotLink:
         f = {k.decode(): v.decode() for k, v in raw.items()}
         return Session(session_id=session_id, robot_id=f["robot_id"], plan_id=f["plan_id"],
                        idempotency_key=f["idempotency_key"], created_at=float(f["created_at"]),
-                       plan=Plan.model_validate_json(f["plan"]))
+                       plan=Plan.model_validate_json(f["plan"]),
+                       patient=PatientRef.model_validate_json(f["patient"]) if "patient" in f else None)
 
     async def state(self, session: Session) -> dict[str, Any]:
         """The session as the agent reports it: each step's latest event and the plan's outcome."""

@@ -1,5 +1,6 @@
-"""What the console shows besides step events: a session's latest ultrasound frame, its report and key
-frames, and a robot's liveness. Read-only views of what the agent wrote to Redis.
+"""What the console shows besides step events: a session's latest ultrasound frame, a report's key
+frames (the report itself: server/execution/reports.py), and a robot's liveness. Read-only views of what
+the agent wrote to Redis.
 
 Frames are the big entries of the link (tens of KiB each, the stream trimmed to ~30 s), so the latest
 frame is found by paging backwards a few entries at a time, never by reading the whole stream.
@@ -14,7 +15,7 @@ from typing import Any
 from server.execution.link import RobotLink, Session
 from shared.errors import EnvelopeError
 from shared.latch import describe_latch
-from shared.streams import FrameEnvelope, ReportEnvelope, decode_entry
+from shared.streams import FrameEnvelope, decode_entry
 
 #: Entries read per XREVRANGE page, and the most looked at, when searching for a session's latest frame.
 FRAME_PAGE = 4
@@ -68,25 +69,6 @@ async def latest_frame(link: RobotLink, session: Session, source: str = "ultraso
     return None
 
 
-async def session_report(link: RobotLink, session: Session) -> dict[str, Any] | None:
-    """The report this session's plan published (``publish_report``), with the key frames still on the
-    frames stream as data URLs; None until the agent has published it."""
-    departments = [str(s.args["department"]) for s in session.plan.steps if s.api == "publish_report"]
-    names = link.names(session.robot_id)
-    for department in departments:
-        for _id, fields in reversed(await link.redis.xrange(names.reports(department))):
-            try:
-                env = decode_entry(fields)
-            except EnvelopeError:
-                continue
-            if isinstance(env, ReportEnvelope) and env.plan_id == session.plan_id \
-                    and env.sent_at.timestamp() >= session.created_at - 1.0:
-                body = env.model_dump(mode="json")
-                body["key_frames"] = await key_frames(link, session, env.key_frame_ids)
-                return body
-    return None
-
-
 async def key_frames(link: RobotLink, session: Session, frame_ids: list[str]) -> list[dict[str, Any]]:
     """The report's key frames still on the frames stream (a saved PNG copy preferred), in report order."""
     wanted = list(dict.fromkeys(frame_ids))
@@ -119,4 +101,5 @@ async def robot_status(link: RobotLink, robot_id: str | None) -> dict[str, Any]:
             "estop_latched": latch is not None,
             "estop_reason": describe_latch(latch) if latch is not None else None,
             "agent_state": beat.state if beat is not None else None,
+            "exam_setpoint_n": beat.exam_setpoint_n if beat is not None else None,
             "latest_session_id": await link.latest_session_id(names)}

@@ -18,7 +18,8 @@ import redis.asyncio as aioredis
 
 from server.observability.logs import request_id_var
 
-AuditKind = Literal["request", "route", "plan", "answer", "approval", "execution", "control", "outcome", "refused"]
+AuditKind = Literal["request", "route", "plan", "answer", "approval", "execution", "control", "outcome", "refused",
+                    "report-signed"]
 log = logging.getLogger(__name__)
 
 
@@ -38,6 +39,13 @@ class AuditLog:
         self.stream = audit_stream(prefix)
         self.enabled = enabled
 
+    @staticmethod
+    def fields(kind: AuditKind, principal: str | None, body: dict[str, Any]) -> dict[str, str]:
+        """One entry's fields, for :meth:`record_many` and for a caller that must write the entry in the
+        same transaction as what it records (a report's signature and its publication)."""
+        return {"v": "1", "kind": kind, "at": f"{time.time():.6f}", "request_id": request_id_var.get(),
+                "principal": principal or "-", "body": json.dumps(body, default=str)}
+
     async def record(self, kind: AuditKind, principal: str | None = None, **body: Any) -> str | None:
         """XADD one entry; its id, or None when auditing is off or Redis is unreachable."""
         ids = await self.record_many([(kind, body)], principal)
@@ -49,12 +57,10 @@ class AuditLog:
         once it is answered: its request and its outcome together)."""
         if not self.enabled or not entries:
             return []
-        at, request_id = f"{time.time():.6f}", request_id_var.get()
         try:
             async with self.redis.pipeline(transaction=False) as pipe:
                 for kind, body in entries:
-                    pipe.xadd(self.stream, {"v": "1", "kind": kind, "at": at, "request_id": request_id,
-                                            "principal": principal or "-", "body": json.dumps(body, default=str)})
+                    pipe.xadd(self.stream, self.fields(kind, principal, body))
                 ids = await pipe.execute()
         except redis.RedisError as exc:
             log.error("audit entries %s not written: %s", [k for k, _ in entries], exc)

@@ -187,8 +187,26 @@ def log_in(page, stack: Stack, token: str, robot: str = ROBOT) -> None:  # type:
     page.click("#login-form button[type=submit]")
 
 
+#: Made up for the tests: the project holds no patient data.
+PATIENT = {"patient_id": "TEST-0042", "display_name": "Test Patient Q", "exam": "thyroid ultrasound"}
+
+
+def set_patient(page) -> None:  # type: ignore[no-untyped-def]
+    """Enter the (made-up) patient the exam is for, unless the banner already names one."""
+    if page.get_attribute("#patient-banner", "data-set") == "true":
+        return
+    if page.locator("#patient-change").is_visible():
+        page.click("#patient-change")
+    page.fill("#patient-id", PATIENT["patient_id"])
+    page.fill("#patient-name", PATIENT["display_name"])
+    page.fill("#patient-exam", PATIENT["exam"])
+    page.click("#patient-set")
+    page.wait_for_selector("#patient-banner[data-set='true']")
+
+
 def plan_and_run(page, what: str) -> None:  # type: ignore[no-untyped-def]
     """Type the scan command, wait for its plan, press run and say yes (the error cases check what follows)."""
+    set_patient(page)
     page.fill("#request-text", COMMAND)
     page.click("#send")
     wait_js(page, "!document.getElementById('execute').disabled", what)
@@ -252,7 +270,7 @@ def browser_page(playwright, width: int, height: int) -> Iterator:  # type: igno
     assert not errors, errors
 
 
-def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]
+def test_a_scan_from_the_console(page, stack: Stack, redis_url: str) -> None:  # type: ignore[no-untyped-def]
     log_in(page, stack, stack.token)
     page.wait_for_selector("#app:not([hidden])")
     wait_js(page, "document.getElementById('redis-status').dataset.state === 'ok'", "Redis ok in the banner")
@@ -282,10 +300,36 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     accessible(page, "a plan on screen")
     shot(page, "1-plan")
 
-    # Run it: nothing moves on the press alone; the plan is put in words and waits for a yes.
+    # Run with no patient entered: it asks who the exam is for, and nothing is sent.
+    assert page.get_attribute("#patient-banner", "data-set") == "false"
+    page.click("#execute")
+    wait_js(page, "document.getElementById('error').textContent.includes('Who is this exam for')", "the patient asked for")
+    assert page.evaluate("document.activeElement.id") == "patient-id" and page.locator("#confirm").is_hidden()
+    assert page.inner_text("#session-status") == "none"
+    set_patient(page)
+    assert "Test Patient Q" in page.inner_text("#patient-banner") and "TEST-0042" in page.inner_text("#patient-banner")
+
+    # The e-stop is one Tab away from every control on screen, and the next Tab goes on in the normal order.
+    reach = page.evaluate("""() => {
+      const sel = "button, input, textarea, select, a[href], [tabindex]:not([tabindex='-1'])";
+      return [...document.querySelectorAll(sel)].filter(el => !el.disabled && el.offsetParent !== null
+        && el.tabIndex >= 0 && el.id !== 'estop').map(el => el.id).filter(Boolean); }""")
+    assert len(reach) >= 8, reach
+    for control_id in reach:
+        page.focus(f"#{control_id}")
+        page.keyboard.press("Tab")
+        assert page.evaluate("document.activeElement.id") == "estop", f"Tab from #{control_id} did not reach the e-stop"
+        page.keyboard.press("Tab")
+        assert page.evaluate("document.activeElement.id") not in ("estop", control_id), f"stuck after #{control_id}"
+    page.focus("#request-text")
+
+    # Run it: nothing moves on the press alone; the plan is put in words, with the patient and the force,
+    # and waits for a yes.
     page.click("#execute")
     page.wait_for_selector("#confirm:not([hidden])")
     assert "thyroid" in page.inner_text("#confirm-text") and "patient ready" in page.inner_text("#confirm-text")
+    assert "Test Patient Q (ID TEST-0042)" in page.inner_text("#confirm-text")
+    assert "press at 5.0 N" in page.inner_text("#confirm-detail"), page.inner_text("#confirm-detail")
     time.sleep(1.0)
     assert page.inner_text("#session-status") == "none", "a session started before the yes"
     accessible(page, "asking before the run")
@@ -319,6 +363,7 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     assert page.is_enabled("#continue") and not page.is_enabled("#interrupt")
     assert page.evaluate("document.activeElement.id") == "continue", "focus fell off the pressed Interrupt"
     assert page.is_disabled("#force-up") and page.is_enabled("#force-down"), "press harder offered while paused"
+    assert "holding at 5.0 N" in page.inner_text("#session-hold"), page.inner_text("#session-hold")
     shot(page, "3-interrupted")
 
     # A reload mid-scan: the page finds the robot's session again, still paused, its graph caught up.
@@ -342,6 +387,11 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     wait_js(page, "!document.getElementById('report-panel').hidden", "the report")
     assert "endocrinology" in page.inner_text("#report-dept")
     assert page.eval_on_selector_all("#report-findings li", "ls => ls.length") >= 1
+    # A draft, with the patient and what happened (the pause), sent nowhere until the operator signs it.
+    assert page.get_attribute("#report-panel", "data-status") == "draft"
+    assert "DRAFT" in page.inner_text("#report-state") and "Test Patient Q" in page.inner_text("#report-patient")
+    happened = page.inner_text("#report-events")
+    assert "paused by the operator" in happened and "resumed" in happened, happened
     wait_js(page, "Number(document.getElementById('report-frames').dataset.count || 0) >= 1", "report key frames")
     # The segmented key frame is the last live frame, drawn with the organ's outline over it.
     wait_js(page, "document.getElementById('us-frame').dataset.overlay === 'true'", "the segmentation outline")
@@ -349,6 +399,17 @@ def test_a_scan_from_the_console(page, stack: Stack) -> None:  # type: ignore[no
     page.locator("#report-panel").scroll_into_view_if_needed()
     accessible(page, "the report")
     shot(page, "4-report")
+    department = stream_entries(redis_url, f"{stack.prefix}:reports:endocrinology")
+    assert not department, "a report reached the department before it was signed"
+    page.fill("#report-note", "Images reviewed at the bedside.")
+    page.click("#report-sign")
+    wait_js(page, "document.getElementById('report-panel').dataset.status === 'signed'", "the report signed")
+    assert "signed by console-operator" in page.inner_text("#report-state") and page.locator("#report-sign-form").is_hidden()
+    sent = stream_entries(redis_url, f"{stack.prefix}:reports:endocrinology")
+    assert [(e.signed_by, e.patient.patient_id, e.operator_note) for e in sent] == [
+        ("console-operator", "TEST-0042", "Images reviewed at the bedside.")], sent
+    accessible(page, "the signed report")
+    shot(page, "4b-report-signed")
 
 
 def test_errors_a_person_can_read(page, stack: Stack) -> None:  # type: ignore[no-untyped-def]

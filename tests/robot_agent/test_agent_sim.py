@@ -59,8 +59,10 @@ def test_a_plan_from_redis_runs_on_the_sim_and_streams_its_evidence(
     done = [(e.step_index, e.api) for e in events(redis_client, names, "exam-1") if e.status == "completed"]
     assert done == [(i, s["api"]) for i, s in enumerate(EXAM)]
 
-    reports = [e for e in _entries(redis_client, names.reports("hepatology")) if e.plan_id == plan.plan_id]
-    assert len(reports) == 1 and isinstance(reports[0], ReportEnvelope)
+    # The agent only drafts: the department's stream gets the report when an operator signs it (server).
+    assert not [e for e in _entries(redis_client, names.reports("hepatology")) if e.plan_id == plan.plan_id]
+    reports = [e for e in _entries(redis_client, names.report_drafts) if e.plan_id == plan.plan_id]
+    assert len(reports) == 1 and isinstance(reports[0], ReportEnvelope) and reports[0].status == "draft"
     assert reports[0].organ == "liver" and reports[0].force is not None
     assert abs(reports[0].force.mean_n - 5.0) < 0.5 and reports[0].force.max_n < 20.0
 

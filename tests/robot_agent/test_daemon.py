@@ -24,6 +24,7 @@ from shared.streams import (
     decode_entry,
     encode_entry,
 )
+from shared.version import SCHEMA_VERSION
 from tests.robot_agent.test_daemon_support import (
     CHAIN,
     FakeRunner,
@@ -114,7 +115,7 @@ def test_a_failed_step_says_why_in_the_agent_log_on_its_event_and_in_the_outcome
     assert any(m.endswith(f"step 2 (change_probe) failed: {reported}") for m in logged), logged
 
 
-def _raw(kind: str = "command", v: str = "1", body: str | None = None) -> dict[str, str]:
+def _raw(kind: str = "command", v: str = str(SCHEMA_VERSION), body: str | None = None) -> dict[str, str]:
     return {"v": v, "kind": kind, "body": body if body is not None else "{}"}
 
 
@@ -352,7 +353,7 @@ def test_malformed_control_is_audited_and_ignored(
     guard = ControlGuard(inbox, link=link)
     redis_client.xadd(names.control, {"v": "1", "kind": "control", "body": '{"action": "estop"}'})
     redis_client.xadd(names.control, {"v": "1", "kind": "control", "body": "nope"})
-    other = json.loads(encode_entry(decode_entry({"v": "1", "kind": "control", "body": json.dumps(
+    other = json.loads(encode_entry(decode_entry({"v": str(SCHEMA_VERSION), "kind": "control", "body": json.dumps(
         {"kind": "control", "robot_id": "robot-9", "action": "estop"})}))["body"])  # valid, other robot
     redis_client.xadd(names.control, {"v": "1", "kind": "control", "body": json.dumps(other)})
     decision = guard.on_cycle(sample(0.0))

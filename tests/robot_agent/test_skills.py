@@ -92,6 +92,7 @@ def test_full_liver_exam_runs_every_step_and_leaves_a_report(runner: SimRunner, 
     assert saved["saved"] >= 1 and all((Path(saved["folder"]) / f"{f}.png").is_file() for f in saved["frame_ids"])
     report = runner.reports.reports[-1]  # type: ignore[union-attr]
     assert report.department == "hepatology" and report.plan_id == plan.plan_id and report.organ == "liver"
+    assert report.status == "draft" and report.signed_by is None and "Outlined the liver" in " ".join(report.findings)
     assert report.force is not None and abs(report.force.mean_n - 5.0) < 0.5
     assert Path(by_api["publish_report"].result["file"]).is_file()
     assert not runner.world.in_contact() and by_api["return_home"].result["home"]
@@ -266,3 +267,22 @@ def test_a_failed_step_always_has_a_reason() -> None:
     """The step event's detail is all the session shows of a failure: never empty, whatever was raised."""
     assert failure_reason("detect_organ", SkillError("detect_organ: no patient")) == "detect_organ: no patient"
     assert failure_reason("detect_organ", SkillError()) == "detect_organ: SkillError (raised without a message)"
+
+
+def test_the_report_says_what_happened_during_the_exam() -> None:
+    """Pauses, resumes and force changes reach the draft report in order, with the set-point's start and end."""
+    from robot_agent.sim.anatomy import organ_words
+    from robot_agent.skills.report import exam_events
+    from robot_agent.skills.state import ExamState
+    from shared.streams import ControlEnvelope
+
+    state = ExamState(force_log=[(0.0, 4.9, 5.0), (1.0, 5.4, 5.5), (2.0, 5.5, 5.5)])
+    controls = [ControlEnvelope(robot_id="r1", action="interrupt"), ControlEnvelope(robot_id="r1", action="continue"),
+                ControlEnvelope(robot_id="r1", action="increase_force", delta_n=0.5)]
+    events = exam_events(state, controls)
+    assert [e.split(": ", 1)[1] for e in events[:3]] == [
+        "paused by the operator.", "resumed.", "pressing force raised by 0.5 N on request."], events
+    assert events[3] == "The pressing set-point went from 5.0 N to 5.5 N during the scan."
+    assert exam_events(ExamState(force_log=[(0.0, 5.0, 5.0), (1.0, 5.0, 5.01)]), []) == []
+    assert organ_words("kidney_left") == "left kidney" and organ_words("liver_right") == "liver"
+    assert organ_words("carotid_artery_right") == "right carotid artery" and organ_words("spleen_left") == "spleen"

@@ -134,13 +134,14 @@ def test_latest_frame_report_and_robot_status_come_from_the_agents_streams(
     assert abs(float(pixels.mean()) - 200) < 5
     assert client.get(f"/sessions/{sid}/frame", headers={"If-None-Match": '"us-2"'}).status_code == 304
 
-    assert client.get(f"/sessions/{sid}/report").status_code == 404  # not published yet
+    assert client.get(f"/sessions/{sid}/report").status_code == 404  # not drafted yet
     frame("us-1-saved", 120)
-    r.xadd(names.reports("endocrinology"), encode_entry(ReportEnvelope(
+    r.xadd(names.report_drafts, encode_entry(ReportEnvelope(
         robot_id=robot, plan_id=plan_id, department="endocrinology", organ="thyroid",
         findings=["thyroid visualised"], key_frame_ids=["us-1", "us-gone"])))
     report = client.get(f"/sessions/{sid}/report", headers=bearer(VIEWER_TOKEN)).json()
     assert report["findings"] == ["thyroid visualised"] and report["department"] == "endocrinology"
+    assert report["status"] == "draft" and report["signed_by"] is None
     # The saved copy stands in for us-1; a key frame trimmed off the stream is left out, not an error.
     assert [k["frame_id"] for k in report["key_frames"]] == ["us-1"]
     data = base64.b64decode(report["key_frames"][0]["url"].split(",", 1)[1])

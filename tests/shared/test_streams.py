@@ -99,7 +99,8 @@ def test_stream_names_derive_from_one_robot_id() -> None:
     assert names.reports("hepatology") == "uspilot:reports:hepatology"
     with pytest.raises(ValueError, match="department"):
         names.reports("a:b")
-    assert len(set(names.all())) == 11
+    assert names.report_drafts == "uspilot:cell-1:report_drafts"
+    assert len(set(names.all())) == 12
     assert StreamNames.for_robot("cell-1", prefix="lab").commands == "lab:cell-1:commands"
 
 
@@ -201,7 +202,7 @@ def _fields(**change: object) -> dict[str, object]:
         ),
         (_fields(body="x" * (MAX_ENTRY_BYTES + 1)), "over the"),
         (_fields(body=42), "must be bytes or str"),
-        ({b"v": b"1", b"kind": b"\xff", b"body": b"{}"}, "not UTF-8"),
+        ({b"v": str(SCHEMA_VERSION).encode(), b"kind": b"\xff", b"body": b"{}"}, "not UTF-8"),
     ],
 )
 def test_malformed_entries_raise_envelope_error(fields: dict, fragment: str) -> None:

@@ -20,6 +20,7 @@ export function explain(status, detail, path) {
   if (status === 0) return `The server cannot be reached (${path}): is it running?`;
   if (status === 401) return `Not logged in or the token is not valid: ${text}`;
   if (status === 403) return `Your role may not do this: ${text}`;
+  if (status === 409 && /report\/sign/.test(path || "")) return `Not signed: ${text}`;
   if (status === 409) return `The robot refuses: ${text}`;
   if (status === 413) return `The request is too long: ${text}`;
   if (status === 422 || status === 400) return `Invalid request: ${text}`;

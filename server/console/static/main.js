@@ -3,9 +3,12 @@
 
 import { api, ApiError, auth, CONTROL_APIS, sessionEvents } from "./api.js";
 import { ForcePlot } from "./forceplot.js";
-import { drawFrame, LiveFrame } from "./frames.js";
+import { LiveFrame } from "./frames.js";
 import { PlanGraph } from "./graph.js";
 import { Mic } from "./mic.js";
+import { PatientBanner } from "./patient.js";
+import { showReport } from "./report.js";
+import { keepEstopInReach } from "./reach.js";
 import { callText, departmentWords, intentWords, organWords, stepWords } from "./words.js";
 
 const $ = (id) => document.getElementById(id);
@@ -19,8 +22,9 @@ const STOP_DIRECTION = new Set(["interrupt", "decrease_force", "estop"]);
 const UNSURE_ROUTE = 0.8;
 
 const state = { robot: null, plan: null, session: null, events: null, lastTcp: null, segFrameId: null,
-  segOutline: null, segOrgan: null, latched: false, pending: null, defaultRobot: "robot-1" };
-let graph, plot, live;
+  segOutline: null, segOrgan: null, latched: false, pending: null, defaultRobot: "robot-1", examSetpoint: null,
+  holdingN: null };
+let graph, plot, live, patient;
 
 function showError(message) { const e = $("error"); e.textContent = message; e.hidden = false; log(`error: ${message}`); }
 function clearError() { $("error").hidden = true; $("error").textContent = ""; }
@@ -41,6 +45,8 @@ function setSession(status) {
   const focused = document.activeElement;
   const s = $("session-status");
   s.textContent = status; s.dataset.status = status;
+  // A pause holds the probe where it is, pressing at the exam's set-point: say at how much.
+  $("session-hold").textContent = status === "paused" && state.holdingN !== null ? `holding at ${state.holdingN.toFixed(1)} N` : "";
   const active = state.session && !FINAL.has(status);
   $("interrupt").disabled = !active || status === "paused";
   $("continue").disabled = !active || status !== "paused";
@@ -111,6 +117,7 @@ async function pollStatus() {
   try {
     const r = await api(`/robots/${encodeURIComponent(state.robot)}/status`);
     state.latched = Boolean(r.estop_latched);
+    state.examSetpoint = r.exam_setpoint_n ?? null;
     showStopPanel(r);
     updateRun();
     if (!state.session && r.latest_session_id) await rejoin(r);
@@ -180,6 +187,7 @@ async function rejoin(robotStatus) {
     const st = await api(`/sessions/${encodeURIComponent(id)}`);
     if (FINAL.has(st.status) || !st.plan || state.session) return;
     showPlan({ ...st.plan, valid: true, violations: [] });
+    if (st.patient) patient.set(st.patient, { quiet: true });
     follow({ session_id: st.session_id, robot_id: st.robot_id, events_url: `/sessions/${encodeURIComponent(id)}/events` });
     if (robotStatus.agent_state === "held") setSession("paused");
     log(`rejoined the running session ${id}`);
@@ -300,11 +308,18 @@ async function submit(text) {
 // ------------------------------------------------------------------ execution
 function askToRun() {
   if (!state.plan) return;
+  const who = patient.current;
+  if (!who) {
+    showError("Who is this exam for? Enter the patient's ID and name first: the report is signed for them.");
+    patient.ask();
+    return;
+  }
   const plan = state.plan;
   const sure = Number($("route-confidence").dataset.value || 1);
   const doubt = sure < UNSURE_ROUTE ? `I was only ${(100 * sure).toFixed(0)} % sure this was a request to scan: read the steps first. ` : "";
-  confirmThen(`${describePlan(plan)} on ${state.robot}. Is the patient ready?`,
-    `${doubt}Lying in position, gel on the skin, told the probe will touch them. The robot starts when you press Yes.`,
+  const force = state.examSetpoint ? ` The probe will press at ${state.examSetpoint.toFixed(1)} N (every exam starts there).` : "";
+  confirmThen(`${describePlan(plan)} for ${who.display_name} (ID ${who.patient_id}) on ${state.robot}. Is the patient ready?`,
+    `${doubt}Lying in position, gel on the skin, told the probe will touch them.${force} The robot starts when you press Yes.`,
     "Yes, start the scan", execute);
 }
 
@@ -312,7 +327,8 @@ async function execute() {
   clearError();
   $("execute").disabled = true;
   try {
-    const session = await api("/execute", { method: "POST", body: { plan_id: state.plan.plan_id, robot_id: state.robot } });
+    const session = await api("/execute", { method: "POST",
+      body: { plan_id: state.plan.plan_id, robot_id: state.robot, patient: patient.current } });
     follow(session);
   } catch (err) {
     showError(err.message);
@@ -322,7 +338,7 @@ async function execute() {
 
 function follow(session) {
   if (state.events) state.events.close();
-  state.session = session; state.lastTcp = null; state.segFrameId = null;
+  state.session = session; state.lastTcp = null; state.segFrameId = null; state.holdingN = null;
   clearReadouts();
   $("session-id").textContent = session.session_id;
   $("report-panel").hidden = true;
@@ -358,6 +374,7 @@ function onTelemetry(ev) {
   $("plot-points").textContent = String(plot.points.length);
   $("force-plot").dataset.points = String(plot.points.length);
   $("force-now").textContent = `now ${ev.force_n.toFixed(2)} N / set-point ${ev.setpoint_n.toFixed(2)} N`;
+  if (ev.setpoint_n > 0) state.holdingN = ev.setpoint_n;
   if (state.lastTcp && ev.t > state.lastTcp.t) {
     const [a, b] = [state.lastTcp.p, ev.tcp_position];
     const mm = 1000 * Math.hypot(b[0] - a[0], b[1] - a[1], b[2] - a[2]);
@@ -377,37 +394,32 @@ async function onEnd(outcome) {
   log(`session ended: ${outcome.status}${outcome.reason ? ` — ${outcome.reason}` : ""}`);
   updateRun();
   try {
-    showReport(await api(`/sessions/${state.session.session_id}/report`));
+    showReport(await api(`/sessions/${state.session.session_id}/report`), outline());
+    log("report drafted: read it, then sign it to send it");
   } catch (err) {
     if (!(err instanceof ApiError && err.status === 404)) showError(err.message);
   }
 }
 
-async function showReport(rep) {
-  $("report-panel").hidden = false;
-  $("report-dept").textContent = `to ${rep.department}${rep.organ ? ` · ${rep.organ}` : ""}`;
-  $("report-findings").replaceChildren(...rep.findings.map((f) => { const li = document.createElement("li"); li.textContent = f; return li; }));
-  const rows = Object.entries(rep.measurements || {});
-  if (rep.force) rows.push(["force mean / max / RMSE (N)", `${rep.force.mean_n.toFixed(2)} / ${rep.force.max_n.toFixed(2)} / ${rep.force.rmse_n.toFixed(2)}`]);
-  $("report-measurements").replaceChildren(...rows.map(([k, v]) => {
-    const tr = document.createElement("tr");
-    tr.innerHTML = "<td></td><td></td>"; tr.cells[0].textContent = k;
-    tr.cells[1].textContent = typeof v === "number" ? v.toFixed(2) : v;
-    return tr;
-  }));
-  const figs = [];
-  for (const kf of rep.key_frames || []) {
-    const fig = document.createElement("figure");
-    const canvas = document.createElement("canvas");
-    const cap = document.createElement("figcaption");
-    cap.textContent = `${kf.frame_id} · t ${kf.t.toFixed(1)} s`;
-    fig.append(canvas, cap); figs.push(fig);
-    const img = new Image();
-    img.onload = () => drawFrame(canvas, img, kf.frame_id === state.segFrameId ? state.segOutline : null, state.segOrgan);
-    img.src = kf.url;
+function outline() { return state.segFrameId ? { frameId: state.segFrameId, points: state.segOutline, organ: state.segOrgan } : null; }
+
+/** The operator's signature: only now does the report go to the department (with the patient and signer). */
+async function signReport() {
+  clearError();
+  if (!state.session) return;
+  $("report-sign").disabled = true;
+  try {
+    const body = { note: $("report-note").value.trim() };
+    if (patient.current) body.patient = patient.current;
+    const rep = await api(`/sessions/${state.session.session_id}/report/sign`, { method: "POST", body });
+    showReport(rep, outline());
+    log(`report signed by ${rep.signed_by} and sent to ${rep.department}`);
+    $("report-state").focus();
+  } catch (err) {
+    showError(err.message);
+  } finally {
+    $("report-sign").disabled = false;
   }
-  $("report-frames").replaceChildren(...figs);
-  $("report-frames").dataset.count = String(figs.length);
 }
 
 /** The e-stop works before log-in too (the server's auth.anonymous_estop): a stop is never harder than a start. */
@@ -443,6 +455,11 @@ async function start() {
   graph = new PlanGraph($("plan-graph"));
   plot = new ForcePlot($("force-plot"), { onFps: (fps) => { $("plot-fps").textContent = fps.toFixed(0); $("plot-fps").dataset.value = fps.toFixed(1); } });
   live = new LiveFrame($("us-frame"), $("frame-id"));
+  patient = new PatientBanner({ banner: $("patient-banner"), change: $("patient-change"), form: $("patient-form"),
+    id: $("patient-id"), name: $("patient-name"), exam: $("patient-exam") },
+  { onChange: (p) => { clearError(); log(`patient: ${p.display_name} (${p.patient_id})`); $("request-text").focus(); }, onError: showError });
+  $("report-sign-form").addEventListener("submit", (e) => { e.preventDefault(); signReport(); });
+  keepEstopInReach($("estop"));
   // A spoken request goes into the box and is planned at once: stops act, anything that moves asks first.
   new Mic($("mic"), { onText: (t) => { $("request-text").value = t; submit(t); }, onError: showError });
   $("estop").addEventListener("click", estop);
