@@ -64,6 +64,10 @@ def check_request_text(text: object) -> str:
     if len(stripped) > MAX_REQUEST_CHARS:
         raise RequestTextError(f"'text' has {len(stripped)} characters; the limit is {MAX_REQUEST_CHARS}",
                                too_long=True)
+    try:
+        stripped.encode("utf-8")
+    except UnicodeEncodeError as exc:  # a lone surrogate ("\ud800"): no tokenizer can take it
+        raise RequestTextError(f"'text' is not valid Unicode: a lone surrogate at character {exc.start}") from None
     return stripped
 
 

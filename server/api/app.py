@@ -10,12 +10,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 from urllib.parse import quote, urlsplit, urlunsplit
 
 import redis.asyncio as aioredis
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
@@ -78,6 +82,20 @@ async def trim_heap_periodically(interval_s: float | None) -> None:
         await asyncio.to_thread(release_free_heap)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every float JSON cannot carry (NaN, ±Infinity) as its name and every string's lone
+    surrogates replaced, so an error that quotes bad input can always be sent."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, str):
+        return value.encode("utf-8", "replace").decode("utf-8")
+    if isinstance(value, dict):
+        return {json_safe(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     metrics = Metrics()
@@ -119,6 +137,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = metrics
     app.state.auth = auth
     app.state.voice = voice.VoiceTranscriber(settings)  # cheap: the recogniser itself is built on first use
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        # The default handler echoes the rejected input, and NaN, Infinity or a lone surrogate cannot be
+        # written as JSON: the 422 became a 500 (issue 21, defect 3). Say the same, in values JSON can carry.
+        return JSONResponse(status_code=422, content={"detail": json_safe(jsonable_encoder(exc.errors()))})
 
     @app.exception_handler(BatcherFullError)
     async def overloaded(_request: Request, exc: BatcherFullError) -> JSONResponse:

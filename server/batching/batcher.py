@@ -123,6 +123,20 @@ class MicroBatcher:
                     break
             return batch
 
+    def _run_alone(self, key: Hashable, batch: list[Any]) -> None:
+        """After a batch failed: each item on its own, so the item that broke it fails only its own caller
+        (a text the tokenizer refuses had failed every request batched with it). Rare, so the retry's
+        cost does not matter."""
+        for p in batch:
+            try:
+                results = self._run_batch(key, [p.item])
+                if len(results) != 1:
+                    raise RuntimeError(f"batch function returned {len(results)} results for 1 item")
+            except BaseException as exc:  # noqa: BLE001 - the caller must hear of it
+                p.future.set_exception(exc)
+            else:
+                p.future.set_result(results[0])
+
     def _work(self) -> None:
         self._worker_ident = threading.get_ident()
         while (batch := self._take_batch()) is not None:
@@ -132,6 +146,11 @@ class MicroBatcher:
                 results = self._run_batch(key, [p.item for p in batch])
                 if len(results) != len(batch):
                     raise RuntimeError(f"batch function returned {len(results)} results for {len(batch)} items")
+            except Exception as exc:  # noqa: BLE001 - one bad item must not fail the others of its batch
+                if len(batch) == 1:
+                    batch[0].future.set_exception(exc)
+                else:
+                    self._run_alone(key, batch)
             except BaseException as exc:  # noqa: BLE001 - every caller must hear of it
                 for p in batch:
                     p.future.set_exception(exc)
@@ -141,5 +160,5 @@ class MicroBatcher:
             if self._observer is not None:
                 try:
                     self._observer(key, len(batch), time.perf_counter() - t0, self.depth)
-                except Exception:  # noqa: BLE001 - metrics never break serving
+                except Exception:
                     log.exception("batch observer failed")

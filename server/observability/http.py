@@ -2,8 +2,14 @@
 stream copy per request, which is a measurable share of a 30 ms route).
 
 Per request it sets the request id (a tame client X-Request-ID or a fresh one) for the logs and the
-response header, refuses bodies over the size bound before they are read, and records the latency
-histogram, the status counter and one JSON log line without the query string.
+response header, refuses bodies over the size bound, and records the latency histogram, the status
+counter and one JSON log line without the query string.
+
+The size bound is hand-written rather than FastAPI's ``max_body_size`` because that one answers an
+oversized Content-Length in plain text ("Content Too Large") in place of the JSON error every other
+refusal gets, without the limit. A body that declares its length is refused before it is read; a chunked
+body is counted as it arrives and refused at the limit (issue 21, defect 1: a chunked 1 MB body got 200,
+and a 200 MB one without a token was read whole before the 401).
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
+from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.observability.logs import request_id_from, request_id_var
@@ -55,7 +62,7 @@ class RequestObserver:
             if length.isdigit() and int(length) > limit:
                 await _too_large(send_with_id, limit)
             else:
-                await self.app(scope, receive, send_with_id)
+                await self.app(scope, _counted(receive, limit), send_with_id)
         finally:
             self._observe(scope, status, time.perf_counter() - t0)
             request_id_var.reset(token)
@@ -70,8 +77,29 @@ class RequestObserver:
                                    "ms": round(seconds * 1e3, 2), "principal": getattr(principal, "name", None)})
 
 
+def _counted(receive: Receive, limit: int) -> Receive:
+    """``receive`` that raises a 413 once more than ``limit`` body bytes have arrived: FastAPI re-raises an
+    HTTPException from reading the body, so the client gets the usual JSON answer and nothing more is read."""
+    seen = 0
+
+    async def counted() -> Message:
+        nonlocal seen
+        message = await receive()
+        if message["type"] == "http.request":
+            seen += len(message.get("body", b""))
+            if seen > limit:
+                raise HTTPException(413, detail=_over(limit))
+        return message
+
+    return counted
+
+
+def _over(limit: int) -> str:
+    return f"request body over {limit} bytes"
+
+
 async def _too_large(send: Send, limit: int) -> None:
-    body = f'{{"detail":"request body over {limit} bytes"}}'.encode()
+    body = f'{{"detail":"{_over(limit)}"}}'.encode()
     await send({"type": "http.response.start", "status": 413,
                 "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
     await send({"type": "http.response.body", "body": body})

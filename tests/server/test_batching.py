@@ -75,6 +75,33 @@ def test_a_failing_batch_fails_each_of_its_callers_and_the_batcher_goes_on() -> 
         batcher.close()
 
 
+def test_one_bad_item_fails_only_its_own_caller_not_its_batch() -> None:
+    """Issue 21, defect 2: a text the tokenizer refused failed every request batched with it (69 of 105)."""
+    calls: list[list[int]] = []
+
+    def picky(key, items):  # type: ignore[no-untyped-def]
+        calls.append(list(items))
+        time.sleep(0.01)
+        if any(x < 0 for x in items):
+            raise ValueError("negative input")
+        return [x + 1 for x in items]
+
+    batcher = MicroBatcher(picky, max_batch=8, max_wait_s=0.05, max_queue=100)
+    try:
+        def call(x: int) -> object:
+            try:
+                return batcher.call(("k",), x)
+            except ValueError as exc:
+                return exc
+
+        with ThreadPoolExecutor(16) as pool:
+            results = list(pool.map(call, [-1, *range(1, 16)]))
+        assert isinstance(results[0], ValueError) and results[1:] == [x + 1 for x in range(1, 16)], results
+        assert any(len(c) > 1 and -1 in c for c in calls), "the bad item was never batched with others"
+    finally:
+        batcher.close()
+
+
 def test_a_full_queue_is_refused_not_grown() -> None:
     gate = threading.Event()
 

@@ -62,7 +62,26 @@ def test_bad_input_is_a_4xx_with_a_reason(client: TestClient, path: str) -> None
     wrong_type = client.post(path, json={"text": 12})
     assert wrong_type.status_code == 422
     huge = client.post(path, content=b"{" + b" " * 70_000 + b"}", headers={"content-type": "application/json"})
-    assert huge.status_code == 413
+    assert huge.status_code == 413 and "65536" in huge.json()["detail"]
+
+
+def _chunks(total: int, size: int = 16 * 1024):  # type: ignore[no-untyped-def]
+    """A JSON body of about ``total`` bytes sent chunked (a generator: no Content-Length header)."""
+    yield b'{"text": "'
+    for _ in range(total // size):
+        yield b"x" * size
+    yield b'"}'
+
+
+@pytest.mark.parametrize("path", ["/route", "/execute"])
+def test_a_chunked_body_over_the_limit_is_refused_without_reading_it_all(client: TestClient, path: str) -> None:
+    """Issue 21, defect 1: the limit counted only Content-Length, so a chunked 1 MB body got 200 (or 202), and
+    a 200 MB one without a token was read whole before the 401."""
+    resp = client.post(path, content=_chunks(1024 * 1024), headers={"content-type": "application/json"})
+    assert resp.status_code == 413 and "65536" in resp.json()["detail"], resp.text
+    anonymous = client.post(path, content=_chunks(2 * 1024 * 1024),
+                            headers={"content-type": "application/json", "Authorization": ""})
+    assert anonymous.status_code == 413, anonymous.text  # cut off at the limit, before auth reads anything
 
 
 def test_openapi_documents_the_endpoints(client: TestClient) -> None:
@@ -92,3 +111,21 @@ def test_shutdown_is_bounded_when_a_background_task_ignores_cancellation(
         caplog.set_level(logging.WARNING, logger="uspilot.http")
     warned = [r.getMessage() for r in caplog.records if "still running" in r.getMessage()]
     assert warned and "stubborn" in warned[0]
+
+
+@pytest.mark.parametrize(("path", "body", "says"), [
+    ("/route", b'{"text": NaN}', "string"),
+    ("/route", b'{"text": Infinity}', "string"),
+    ("/route", b'{"text": "scan \\ud800 liver"}', "surrogate"),
+    ("/plan", b'{"text": "scan \\udfff my liver please"}', "surrogate"),
+    ("/robots/robot-1/control", b'{"action": "increase_force", "delta_n": NaN}', "delta_n"),
+    ("/robots/robot-1/control", b'{"action": "decrease_force", "delta_n": -Infinity}', "greater than 0"),
+])
+def test_values_json_cannot_carry_are_a_422_with_a_reason_not_a_500(
+    client: TestClient, path: str, body: bytes, says: str
+) -> None:
+    """Issue 21, defects 2 and 3: NaN, Infinity and a lone surrogate made the 422 itself fail (500), and a
+    lone surrogate passed the text check to fail in the tokenizer."""
+    resp = client.post(path, content=body, headers={"content-type": "application/json"})
+    assert resp.status_code == 422, resp.text
+    assert says in resp.text, resp.text
