@@ -79,8 +79,10 @@ def note_robot(request: Request, robot_id: str) -> None:
 
 
 async def start_session(request: Request, link: RobotLink, audit: AuditLog, who: Principal, plan: Plan,
-                        robot_id: str | None, patient: PatientRef | None = None) -> Session:
-    """Publish a plan, audit it, and time the agent's acknowledgement in the background."""
+                        robot_id: str | None, via: str, patient: PatientRef | None = None) -> Session:
+    """Publish a plan, audit its approval and execution, and time the agent's acknowledgement in the
+    background. The approval is audited only once the plan was accepted (valid, robot online, not latched):
+    an approval of a plan that never ran is a refusal, audited as one (issue 21, defect 8)."""
     try:
         session = await link.execute(plan, robot_id, patient)
     except Exception as exc:  # mapped to a 4xx/503, or re-raised as it is
@@ -88,9 +90,11 @@ async def start_session(request: Request, link: RobotLink, audit: AuditLog, who:
             await audit.record("refused", who.name, path=request.url.path, plan_id=plan.plan_id, reason=str(exc))
         raise robot_errors(exc) from exc
     note_robot(request, session.robot_id)
-    await audit.record("execution", who.name, session_id=session.session_id, robot_id=session.robot_id,
-                       plan_id=plan.plan_id, idempotency_key=session.idempotency_key,
-                       apis=[s.api for s in plan.steps], patient_id=patient.patient_id if patient else None)
+    await audit.record_many([
+        ("approval", {"plan_id": plan.plan_id, "via": via, "apis": [s.api for s in plan.steps]}),
+        ("execution", {"session_id": session.session_id, "robot_id": session.robot_id, "plan_id": plan.plan_id,
+                       "idempotency_key": session.idempotency_key, "apis": [s.api for s in plan.steps],
+                       "patient_id": patient.patient_id if patient else None})], who.name)
     await audit.session_started(session.session_id)
     metrics = request.app.state.metrics
     timeout = request.app.state.settings.execution.ack_timeout_s
@@ -135,10 +139,8 @@ async def execute(body: ExecuteRequest, request: Request, link: LinkDep, who: Op
         plan = body.plan if body.plan is not None else await link.stored_plan(body.plan_id or "")
     except Exception as exc:
         raise robot_errors(exc) from exc
-    await audit.record("approval", who.name, plan_id=plan.plan_id, via="/execute",
-                       apis=[s.api for s in plan.steps])
     return SessionResponse(**session_json(await start_session(request, link, audit, who, plan, body.robot_id,
-                                                              body.patient)))
+                                                              "/execute", body.patient)))
 
 
 @router.get("/sessions/{session_id}", response_model=SessionState, summary="A session's state and step outcomes")

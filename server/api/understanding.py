@@ -99,8 +99,7 @@ async def plan(body: PlanRequest, request: Request, services: ServicesDep, link:
                                                        reason=f"request: {text[:200]}")
             else:
                 check_role(who, "operator", "executing a plan")
-                await audit.record("approval", who.name, plan_id=result.plan.plan_id, via="/plan execute")
-                session = await start_session(request, link, audit, who, result.plan, body.robot_id)
+                session = await start_session(request, link, audit, who, result.plan, body.robot_id, "/plan execute")
                 out["session"] = session_json(session)
         except AuthError as exc:
             await audit.record("refused", who.name, path="/plan", status=exc.status, reason=exc.reason)

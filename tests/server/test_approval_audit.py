@@ -1,0 +1,47 @@
+"""An approval is audited only for a plan that was sent (issue 21, defect 8: 22 approvals for 9 executions)."""
+
+from __future__ import annotations
+
+import json
+from uuid import uuid4
+
+import redis
+from fastapi.testclient import TestClient
+
+from server.observability.audit import audit_stream
+from server.settings import Settings
+from shared.streams import HeartbeatEnvelope, StreamNames, encode_entry
+
+VALID = {"request": "scan the thyroid", "graph_id": "ultrasound", "planner": "test", "edges": [[0, 1]],
+         "steps": [{"api": "segment_organ", "args": {"organ": "thyroid"}},
+                   {"api": "publish_report", "args": {"department": "endocrinology"}}]}
+
+
+def _audits(r: redis.Redis, settings: Settings, plan_id: str) -> list[str]:
+    out = []
+    for _id, f in r.xrange(audit_stream(settings.redis_prefix)):
+        body = json.loads(f[b"body"])
+        if body.get("plan_id") == plan_id:
+            out.append(f[b"kind"].decode())
+    return out
+
+
+def test_a_refused_plan_leaves_a_refusal_and_no_approval(client: TestClient, settings: Settings,
+                                                         redis_url: str) -> None:
+    r = redis.Redis.from_url(redis_url)
+    robot = f"approve-{uuid4().hex[:6]}"
+    backwards = {**VALID, "plan_id": uuid4().hex, "edges": [[1, 0]]}  # the report before the segmentation
+    assert client.post("/execute", json={"plan": backwards, "robot_id": robot}).status_code == 422
+    assert "approval" not in _audits(r, settings, backwards["plan_id"]), _audits(r, settings, backwards["plan_id"])
+    assert "refused" in _audits(r, settings, backwards["plan_id"])
+
+    offline = {**VALID, "plan_id": uuid4().hex}
+    assert client.post("/execute", json={"plan": offline, "robot_id": robot}).status_code == 503  # no heartbeat
+    assert _audits(r, settings, offline["plan_id"]) == ["refused"]
+
+    names = StreamNames.for_robot(robot, prefix=settings.redis_prefix)
+    r.xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot, source="agent", seq=0)))
+    sent = {**VALID, "plan_id": uuid4().hex}
+    assert client.post("/execute", json={"plan": sent, "robot_id": robot}).status_code == 202
+    assert _audits(r, settings, sent["plan_id"]) == ["approval", "execution"]
+    r.close()
