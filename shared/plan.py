@@ -6,6 +6,7 @@ agent (before it moves) both call :func:`ensure_valid`, so the two ends share on
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime
 from functools import partial
 from typing import Literal
@@ -17,7 +18,7 @@ from shared.api_graph import ApiCall, ApiGraph
 from shared.version import SCHEMA_VERSION, check_schema_version
 
 ViolationKind = Literal[
-    "unknown_api", "bad_args", "edge_index", "edge_not_in_graph", "cycle", "graph_mismatch", "empty", "order"
+    "unknown_api", "bad_args", "edge_index", "edge_not_in_graph", "cycle", "graph_mismatch", "empty", "order", "intent"
 ]
 
 
@@ -96,6 +97,10 @@ def validate_plan(plan: Plan, graph: ApiGraph) -> list[PlanViolation]:
             continue
         for err in graph.validate_args(call.api, call.args):
             out.append(PlanViolation(kind="bad_args", step=i, message=f"step {i} ({call.api}): {err}"))
+        for name, value in call.args.items():  # every JSON-schema comparison with NaN is false: check here
+            if isinstance(value, float) and not math.isfinite(value):
+                out.append(PlanViolation(kind="bad_args", step=i,
+                                         message=f"step {i} ({call.api}): {name} is {value}; a number must be finite"))
     n = len(plan.steps)
     usable: set[tuple[int, int]] = set()
     for src, dst in plan.edges:
@@ -140,6 +145,15 @@ def _order_violations(n: int, edges: set[tuple[int, int]]) -> list[PlanViolation
                              message=f"step {k} follows no earlier step, so the graph does not allow it here")
                for k in range(1, n) if k not in joined)
     return out
+
+
+def ensure_executable(plan: Plan, graph: ApiGraph) -> Plan:
+    """:func:`ensure_valid`, and a robot plan: what the agent itself accepts (a ``qa`` plan answers a
+    question; it never goes to a robot), so the server refuses what the agent would refuse."""
+    if plan.intent != "robot":
+        raise PlanValidationError([PlanViolation(kind="intent", message=f"a {plan.intent!r} plan answers a question "
+                                                 "and cannot run on a robot; only robot plans are executed")])
+    return ensure_valid(plan, graph)
 
 
 def ensure_valid(plan: Plan, graph: ApiGraph) -> Plan:

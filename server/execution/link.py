@@ -23,7 +23,7 @@ from server.settings import ExecutionSettings
 from shared.api_graph import ApiGraph
 from shared.errors import EnvelopeError
 from shared.latch import describe_latch
-from shared.plan import Plan, ensure_valid
+from shared.plan import Plan, ensure_executable
 from shared.streams import (
     CommandEnvelope,
     ControlAction,
@@ -112,8 +112,9 @@ class RobotLink:
         return Plan.model_validate_json(raw)
 
     async def execute(self, plan: Plan, robot_id: str | None = None, patient: PatientRef | None = None) -> Session:
-        """Validate, then XADD the plan to the robot's command stream under a fresh idempotency key."""
-        ensure_valid(plan, self.graph)
+        """Validate (as the agent will: a valid robot plan), then XADD the plan to the robot's command stream
+        under a fresh idempotency key."""
+        ensure_executable(plan, self.graph)
         names = self.names(robot_id)
         await self.require_online(names)
         latch = await self.redis.get(names.latch)

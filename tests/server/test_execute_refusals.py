@@ -1,8 +1,10 @@
-"""An approval is audited only for a plan that was sent (issue 21, defect 8: 22 approvals for 9 executions)."""
+"""/execute refuses what the agent would refuse, and audits an approval only for a plan it sent (issue 21,
+defects 4 and 8: NaN arguments and ``qa`` plans got 202; 22 approvals for 9 executions)."""
 
 from __future__ import annotations
 
 import json
+import math
 from uuid import uuid4
 
 import redis
@@ -44,4 +46,22 @@ def test_a_refused_plan_leaves_a_refusal_and_no_approval(client: TestClient, set
     sent = {**VALID, "plan_id": uuid4().hex}
     assert client.post("/execute", json={"plan": sent, "robot_id": robot}).status_code == 202
     assert _audits(r, settings, sent["plan_id"]) == ["approval", "execution"]
+    r.close()
+
+
+def test_the_server_refuses_what_the_agent_would(client: TestClient, settings: Settings, redis_url: str) -> None:
+    r = redis.Redis.from_url(redis_url)
+    robot = f"refuse-{uuid4().hex[:6]}"
+    names = StreamNames.for_robot(robot, prefix=settings.redis_prefix)
+    r.xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot, source="agent", seq=0)))
+    nan = {"request": "press harder", "graph_id": "ultrasound", "planner": "test", "edges": [],
+           "steps": [{"api": "increase_force", "args": {"delta_n": math.nan}}]}
+    body = json.dumps({"plan": nan, "robot_id": robot}).encode()  # json.dumps writes NaN, as a client may
+    resp = client.post("/execute", content=body, headers={"content-type": "application/json"})
+    assert resp.status_code == 422 and "must be finite" in resp.json()["detail"], resp.text
+    for steps, edges in ((VALID["steps"][::-1], [[0, 1]]), ([], [])):
+        qa = {**VALID, "intent": "qa", "steps": steps, "edges": edges}
+        resp = client.post("/execute", json={"plan": qa, "robot_id": robot})
+        assert resp.status_code == 422 and "only robot plans are executed" in resp.json()["detail"], resp.text
+    assert r.xlen(names.commands) == 0
     r.close()
