@@ -233,7 +233,11 @@ class RobotLink:
     # ------------------------------------------------------------------ the event stream
     async def follow(self, session: Session) -> AsyncIterator[tuple[str, dict[str, Any]]]:
         """(event name, data) for every step event and some telemetry of the session, past ones first,
-        until the plan's outcome is recorded or ``sse_max_s`` passes.
+        until the plan's outcome is recorded, the agent rejected it, or ``sse_max_s`` passes.
+
+        A rejection (the agent refused the command before anything moved: stale, latched, malformed) writes
+        step events but no outcome, on purpose (the same key may run after a reset), so it ends the stream
+        itself, with ``{"status": "rejected"}`` (issue 21, defect 5: such streams stayed open 600 s).
 
         The outcome is read *before* each read of the streams: the agent writes a plan's last events and
         its outcome in one MULTI, so once the outcome is seen, draining the streams (without blocking)
@@ -244,8 +248,11 @@ class RobotLink:
         batches = 0
         samples: list[list[float]] = []  # (t, pressing force, set-point) since the last telemetry event
         last_sample_t = float("-inf")
+        rejected: str | None = None
         while time.monotonic() < deadline:
             outcome = await self.redis.hget(names.done, f"{session.idempotency_key}:outcome")
+            if outcome is None and rejected is not None:
+                outcome = json.dumps({"status": "rejected", "reason": rejected})
             # Once the outcome is known, only what is already on the streams is left: read without blocking.
             replies = await self.redis.xread(cursors, block=self.settings.sse_block_ms if outcome is None else None,
                                              count=200)
@@ -255,6 +262,8 @@ class RobotLink:
                     cursors[key] = entry_id.decode() if isinstance(entry_id, bytes) else entry_id
                     env = _decode(fields)
                     if isinstance(env, StepEventEnvelope) and env.idempotency_key == session.idempotency_key:
+                        if env.status == "rejected" and rejected is None:
+                            rejected = env.detail or "rejected by the robot agent"
                         yield "step", json.loads(env.model_dump_json())
                     elif isinstance(env, TelemetryBatchEnvelope) and env.plan_id == session.plan_id:
                         batches += 1
@@ -268,6 +277,8 @@ class RobotLink:
                                                 "force_n": -last.force_n[2], "setpoint_n": last.setpoint_n,
                                                 "tcp_position": list(last.tcp_pose[:3]), "samples": samples}
                             samples = []
+            if outcome is None and rejected is not None:  # seen in this read: drain once more, then end
+                continue
             if outcome is not None and not any(entries for _stream, entries in replies or []):
                 yield "end", json.loads(outcome)
                 return

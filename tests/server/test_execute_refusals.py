@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from uuid import uuid4
 
 import redis
@@ -12,7 +13,7 @@ from fastapi.testclient import TestClient
 
 from server.observability.audit import audit_stream
 from server.settings import Settings
-from shared.streams import HeartbeatEnvelope, StreamNames, encode_entry
+from shared.streams import HeartbeatEnvelope, StepEventEnvelope, StreamNames, encode_entry
 
 VALID = {"request": "scan the thyroid", "graph_id": "ultrasound", "planner": "test", "edges": [[0, 1]],
          "steps": [{"api": "segment_organ", "args": {"organ": "thyroid"}},
@@ -64,4 +65,26 @@ def test_the_server_refuses_what_the_agent_would(client: TestClient, settings: S
         resp = client.post("/execute", json={"plan": qa, "robot_id": robot})
         assert resp.status_code == 422 and "only robot plans are executed" in resp.json()["detail"], resp.text
     assert r.xlen(names.commands) == 0
+    r.close()
+
+
+def test_a_session_the_agent_rejects_ends_its_event_stream(client: TestClient, settings: Settings,
+                                                           redis_url: str) -> None:
+    """Issue 21, defect 5: a rejection writes step events but no outcome, and the stream stayed open 600 s."""
+    r = redis.Redis.from_url(redis_url)
+    robot = f"reject-{uuid4().hex[:6]}"
+    names = StreamNames.for_robot(robot, prefix=settings.redis_prefix)
+    r.xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot, source="agent", seq=0)))
+    session = client.post("/execute", json={"plan": {**VALID, "plan_id": uuid4().hex}, "robot_id": robot}).json()
+    key = client.get(f"/sessions/{session['session_id']}").json()["idempotency_key"]
+    for i, api in enumerate(["segment_organ", "publish_report"]):  # what the agent writes when it refuses
+        r.xadd(names.events, encode_entry(StepEventEnvelope(robot_id=robot, plan_id=session["plan_id"],
+                                                            idempotency_key=key, step_index=i, api=api,
+                                                            status="rejected", detail="command is stale")))
+    t0 = time.monotonic()
+    with client.stream("GET", session["events_url"]) as events:
+        lines = [line for line in events.iter_lines() if line]
+    assert time.monotonic() - t0 < 30, "the event stream of a rejected session stayed open"
+    assert lines[-2:] == ["event: end", 'data: {"status": "rejected", "reason": "command is stale"}'], lines
+    assert client.get(f"/sessions/{session['session_id']}").json()["status"] == "rejected"
     r.close()
