@@ -490,6 +490,30 @@ def train_direct_router_cmd(
     _emit(ckpt.metrics)
 
 
+@train_app.command("stop-spotter")
+def train_stop_spotter_cmd(
+    seed: Annotated[int, typer.Option()] = 0,
+    stops: Annotated[int, typer.Option(min=10, help="Synthesised stop clips (train voices); as many clips of a "
+                                       "short ordinary piece said alone.")] = 1500,
+    ordinary: Annotated[int, typer.Option(min=10, help="Synthesised ordinary sentences.")] = 1500,
+    epochs: Annotated[int, typer.Option(min=1)] = 16,
+    max_false_stops: Annotated[float, typer.Option(min=0.0, max=1.0, help="False-stop rate on dev the threshold "
+                                                   "keeps.")] = 0.01,
+    out: Annotated[Path | None, typer.Option(help="Checkpoint path (default: the shipped one).")] = None,
+) -> None:
+    """Train the stop spotter on espeak-ng speech with noise; the threshold is chosen on the dev voices."""
+    from server.train.stop_spotter import train_stop_spotter
+    from server.voice.stop_spotter import SHIPPED as STOP_SHIPPED
+    from server.voice.tts import SpeechError
+
+    try:
+        ckpt = train_stop_spotter(seed=seed, n_stop=stops, n_ordinary=ordinary, epochs=epochs,
+                                  max_false_stops=max_false_stops, out=out or STOP_SHIPPED)
+    except (SpeechError, FileNotFoundError) as exc:
+        _fail(str(exc), EXIT_UNAVAILABLE)
+    _emit(ckpt.metrics)
+
+
 @train_app.command("live")
 def train_live_cmd(
     seed: Annotated[int, typer.Option()] = 0,
@@ -617,6 +641,33 @@ def bench_planner_speed(
         typer.echo(f"uspilot: {graph} not found; timing graphs/ultrasound.json instead", err=True)
         graph = None
     report = run_planner_speed(graph, requests, repeats)
+    if out:
+        out.write_text(json.dumps(report, indent=2) + "\n")
+    _emit(report)
+
+
+@bench_app.command("stop")
+def bench_stop_cmd(
+    stops: Annotated[int, typer.Option(min=1, help="Stop clips (held-out voices, phrases and carriers).")] = 600,
+    ordinary: Annotated[int, typer.Option(min=1, help="Ordinary clips (Instruction Set test requests, hard "
+                                          "negatives).")] = 400,
+    seed: Annotated[int, typer.Option()] = 11,
+    checkpoint: Annotated[Path | None, typer.Option(help="Spotter checkpoint (default: the shipped one).")] = None,
+    threshold: Annotated[float | None, typer.Option(min=0.0, max=1.0, help="Override the checkpoint's.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write the JSON here.")] = None,
+) -> None:
+    """The stop spotter: stop-direction words caught, false stops on ordinary speech, latency after the word."""
+    from server.bench.voice_stop import run_stop_bench
+    from server.voice.stop_spotter import SHIPPED as STOP_SHIPPED
+    from server.voice.tts import SpeechError
+
+    path = checkpoint or STOP_SHIPPED
+    if not path.is_file():
+        _fail(f"no stop-spotter checkpoint at {path}: train one with `uspilot train stop-spotter`")
+    try:
+        report = run_stop_bench(n_stop=stops, n_ordinary=ordinary, seed=seed, checkpoint=path, threshold=threshold)
+    except (SpeechError, FileNotFoundError) as exc:
+        _fail(str(exc), EXIT_UNAVAILABLE)
     if out:
         out.write_text(json.dumps(report, indent=2) + "\n")
     _emit(report)

@@ -273,6 +273,14 @@ class VoiceSettings(BaseModel):
     vad_window_s: float = Field(default=0.5, gt=0)
     vad_mode: int = Field(default=2, ge=0, le=3)
     max_utterance_s: float = Field(default=20.0, gt=0)
+    #: The always-on stop path (server/voice/stop_spotter.py, ``/voice/stop-listen``): a stop word heard
+    #: in the streamed audio interrupts the robot without the transcript. None: the shipped checkpoint and
+    #: its threshold (chosen on dev voices).
+    stop_listen: bool = True
+    stop_checkpoint: Path | None = None
+    stop_threshold: float | None = Field(default=None, gt=0.0, lt=1.0)
+    #: Largest audio message a listener may send (int16 samples): 0.5 s at 16 kHz is 16 KiB.
+    stop_max_message_bytes: int = Field(default=64 * 1024, ge=1024)
 
 
 class Settings(BaseSettings):

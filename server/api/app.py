@@ -24,7 +24,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
-from server.api import execution, health, media, understanding, voice
+from server.api import execution, health, media, stop_listen, understanding, voice
 from server.batching import BatcherFullError
 from server.console import mount_console
 from server.execution.link import RobotLink
@@ -162,5 +162,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(execution.router)
     app.include_router(media.router)
     app.include_router(voice.router)
+    app.include_router(stop_listen.router)
     mount_console(app)  # the web console at /, last: it never shadows the API, /docs or /metrics
     return app

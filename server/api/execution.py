@@ -13,6 +13,7 @@ from typing import Annotated, Any
 import redis
 from fastapi import APIRouter, Depends, HTTPException, Request, status
 from fastapi.responses import StreamingResponse
+from starlette.requests import HTTPConnection
 
 from server.api.deps import ANONYMOUS_STOPPER, AuditDep, OperatorDep, StopperDep, StreamViewerDep, ViewerDep
 from server.api.schemas import (
@@ -72,7 +73,7 @@ def robot_errors(exc: Exception) -> HTTPException:
 MAX_ROBOTS_REPORTED = 64
 
 
-def note_robot(request: Request, robot_id: str) -> None:
+def note_robot(request: HTTPConnection, robot_id: str) -> None:
     seen: set[str] = request.app.state.robots_seen
     if robot_id in seen or len(seen) < MAX_ROBOTS_REPORTED:
         seen.add(robot_id)
@@ -110,7 +111,7 @@ async def start_session(request: Request, link: RobotLink, audit: AuditLog, who:
     return session
 
 
-async def audited_control(request: Request, link: RobotLink, audit: AuditLog, who: Principal, robot_id: str | None,
+async def audited_control(request: HTTPConnection, link: RobotLink, audit: AuditLog, who: Principal, robot_id: str | None,
                           action: Any, delta_n: float | None, reason: str) -> dict[str, Any]:
     """Send one live control (the caller checked the role) and audit it."""
     try:

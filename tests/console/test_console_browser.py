@@ -254,12 +254,19 @@ def stream_entries(redis_url: str, key: str) -> list:  # type: ignore[type-arg]
 
 
 @contextmanager
-def browser_page(playwright, width: int, height: int) -> Iterator:  # type: ignore[no-untyped-def, type-arg]
-    """A fresh Chromium page of the given viewport; page errors fail the test that opened it."""
+def browser_page(playwright, width: int, height: int, microphone: Path | None = None) -> Iterator:  # type: ignore[no-untyped-def, type-arg]
+    """A fresh Chromium page of the given viewport; page errors fail the test that opened it. With
+    ``microphone``, Chromium's fake capture device plays that WAV (looped) to the page."""
     errors: list[str] = []
+    args, extra = CHROMIUM_ARGS, {}
+    if microphone is not None:
+        args = CHROMIUM_ARGS + ["--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
+                                f"--use-file-for-fake-audio-capture={microphone}"]
+        extra = {"permissions": ["microphone"]}
     with tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
         context = playwright.chromium.launch_persistent_context(profile, executable_path=chromium_path(), headless=True,
-                                                                args=CHROMIUM_ARGS, viewport={"width": width, "height": height})
+                                                                args=args, viewport={"width": width, "height": height},
+                                                                **extra)
         try:
             pg = context.new_page()
             pg.on("pageerror", lambda e: errors.append(str(e)))
@@ -464,29 +471,19 @@ def test_the_microphone_button_turns_speech_into_a_request(stack: Stack, playwri
     wav = tmp_path / "capture.wav"  # a second of silence on each side: the fake device loops the file
     write_wav(wav, np.concatenate([np.zeros(SAMPLE_RATE, np.int16), speech, np.zeros(SAMPLE_RATE, np.int16)]))
     record_s = len(speech) / SAMPLE_RATE + 1.5
-    fake_mic = ["--use-fake-ui-for-media-stream", "--use-fake-device-for-media-stream",
-                f"--use-file-for-fake-audio-capture={wav}"]
-    with tempfile.TemporaryDirectory(prefix="uspilot-chromium-") as profile:
-        context = playwright.chromium.launch_persistent_context(
-            profile, executable_path=chromium_path(), headless=True, args=CHROMIUM_ARGS + fake_mic,
-            permissions=["microphone"], viewport={"width": 1280, "height": 1100})
-        try:
-            pg = context.new_page()
-            pg.set_default_timeout(STEP_S * 1000)
-            log_in(pg, stack, stack.token)
-            pg.wait_for_selector("#app:not([hidden])")
-            pg.click("#mic")
-            wait_js(pg, "document.getElementById('mic').dataset.recording === 'true'", "the microphone recording",
-                    timeout_s=20)
-            time.sleep(record_s)
-            pg.click("#mic")
-            wait_js(pg, "document.getElementById('request-text').value.toLowerCase().includes('thyroid')",
-                    "the spoken request in the request box", timeout_s=90)
-            assert "doctor" not in pg.input_value("#request-text").lower()  # the wake word is not the request
-            wait_js(pg, "document.getElementById('route-intent').dataset.intent === 'robot'", "the spoken request routed")
-            shot(pg, "7-spoken-request")
-        finally:
-            context.close()
+    with browser_page(playwright, 1280, 1100, microphone=wav) as pg:
+        log_in(pg, stack, stack.token)
+        pg.wait_for_selector("#app:not([hidden])")
+        pg.click("#mic")
+        wait_js(pg, "document.getElementById('mic').dataset.recording === 'true'", "the microphone recording",
+                timeout_s=20)
+        time.sleep(record_s)
+        pg.click("#mic")
+        wait_js(pg, "document.getElementById('request-text').value.toLowerCase().includes('thyroid')",
+                "the spoken request in the request box", timeout_s=90)
+        assert "doctor" not in pg.input_value("#request-text").lower()  # the wake word is not the request
+        wait_js(pg, "document.getElementById('route-intent').dataset.intent === 'robot'", "the spoken request routed")
+        shot(pg, "7-spoken-request")
 
 
 def test_nothing_moves_from_free_text_without_a_yes(stack: Stack, playwright, redis_url: str) -> None:  # type: ignore[no-untyped-def]
@@ -615,3 +612,37 @@ def test_a_latched_robot_shows_what_happened_and_how_to_recover(stack: Stack, pl
                     "a protective stop explained", timeout_s=30)
     finally:
         r.delete(names.latch)
+
+
+def test_a_spoken_stop_pauses_the_robot_without_a_press(stack: Stack, playwright, redis_url: str,  # type: ignore[no-untyped-def]
+                                                        tmp_path: Path) -> None:
+    """Issue 24, item 9: with "Spoken stop" on, the page streams the microphone to the server's stop
+    spotter; Chromium's fake capture device plays "please stop" (espeak-ng, made now) and the robot's control
+    stream gets an interrupt, with no transcript, no Send and no confirmation."""
+    import numpy as np
+
+    from server.voice.audio import SAMPLE_RATE, read_wav, write_wav
+    from server.voice.tts import synthesize
+    from shared.streams import ControlEnvelope, HeartbeatEnvelope, StreamNames, encode_entry
+
+    robot = f"spoken-{uuid4().hex[:6]}"
+    names = StreamNames.for_robot(robot, prefix=stack.prefix)
+    redis.Redis.from_url(redis_url).xadd(names.heartbeat, encode_entry(HeartbeatEnvelope(robot_id=robot,
+                                                                                          source="agent", seq=0)))
+    speech = read_wav(synthesize("please stop", tmp_path / "stop.wav", "en-us", 160))
+    wav = tmp_path / "capture.wav"  # the fake device loops the file: two seconds of quiet, then "stop"
+    write_wav(wav, np.concatenate([np.zeros(2 * SAMPLE_RATE, np.int16), speech, np.zeros(SAMPLE_RATE, np.int16)]))
+    with browser_page(playwright, 1280, 800, microphone=wav) as pg:
+        log_in(pg, stack, stack.token, robot=robot)
+        pg.wait_for_selector("#app:not([hidden])")
+        pg.click("#stop-listen")
+        wait_js(pg, "document.getElementById('stop-listen').dataset.state === 'listening'", "the spoken stop on",
+                timeout_s=30)
+        wait_js(pg, "[...document.querySelectorAll('#log li')].some(li => li.textContent.includes('SPOKEN STOP'))",
+                "the spoken stop heard", timeout_s=45)
+        sent = [e for e in stream_entries(redis_url, names.control) if isinstance(e, ControlEnvelope)]
+        assert sent and all(e.action == "interrupt" and "spoken stop" in e.reason for e in sent), sent
+        assert pg.locator("#confirm").is_hidden(), "a spoken stop asked for a confirmation"
+        shot(pg, "12-spoken-stop")
+        pg.click("#stop-listen")
+        wait_js(pg, "document.getElementById('stop-listen').dataset.state === 'off'", "the spoken stop off")

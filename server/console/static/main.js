@@ -9,6 +9,7 @@ import { Mic } from "./mic.js";
 import { PatientBanner } from "./patient.js";
 import { showReport } from "./report.js";
 import { keepEstopInReach } from "./reach.js";
+import { StopListener } from "./stoplisten.js";
 import { callText, departmentWords, intentWords, organWords, stepWords } from "./words.js";
 
 const $ = (id) => document.getElementById(id);
@@ -24,7 +25,7 @@ const UNSURE_ROUTE = 0.8;
 const state = { robot: null, plan: null, session: null, events: null, lastTcp: null, segFrameId: null,
   segOutline: null, segOrgan: null, latched: false, pending: null, defaultRobot: "robot-1", examSetpoint: null,
   holdingN: null };
-let graph, plot, live, patient;
+let graph, plot, live, patient, listener;
 
 function showError(message) { const e = $("error"); e.textContent = message; e.hidden = false; log(`error: ${message}`); }
 function clearError() { $("error").hidden = true; $("error").textContent = ""; }
@@ -173,6 +174,7 @@ async function login(token, robot) {
   }
   $("login").hidden = true; $("app").hidden = false; $("logout").hidden = false;
   pill("who", `logged in · robot ${robot}`, "ok");
+  listener.resume();
   pollStatus();
 }
 
@@ -197,6 +199,7 @@ async function rejoin(robotStatus) {
 }
 
 function logout(message) {
+  if (listener) listener.teardown();
   auth.clear();
   if (state.events) state.events.close();
   state.events = null; state.session = null; state.rejoinTried = null;
@@ -459,6 +462,12 @@ async function start() {
     id: $("patient-id"), name: $("patient-name"), exam: $("patient-exam") },
   { onChange: (p) => { clearError(); log(`patient: ${p.display_name} (${p.patient_id})`); $("request-text").focus(); }, onError: showError });
   $("report-sign-form").addEventListener("submit", (e) => { e.preventDefault(); signReport(); });
+  listener = new StopListener($("stop-listen"), { robot: () => state.robot,
+    onStop: (m) => {
+      log(`SPOKEN STOP heard (sure: ${Math.round(100 * m.probability)} %): the robot was told to interrupt`);
+      if (state.session && !FINAL.has($("session-status").dataset.status)) setSession("paused");
+    },
+    onError: showError, onState: (st) => log(`spoken stop: ${st}`) });
   keepEstopInReach($("estop"));
   // A spoken request goes into the box and is planned at once: stops act, anything that moves asks first.
   new Mic($("mic"), { onText: (t) => { $("request-text").value = t; submit(t); }, onError: showError });
