@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import random
 import time
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -33,15 +32,14 @@ from server.voice.features import FRAME_RATE, HOP, WINDOW, log_mel
 from server.voice.lm import instruction_rows
 from server.voice.stop_spotter import CONTEXT_FRAMES, HOP_S, SHIPPED, SpotterCheckpoint, StopNet, normalise
 
-#: Positive windows per stop clip, ending anywhere from the keyword's end to this much after it (s); the
-#: spacing of ordinary windows (s). Offsets are drawn, not fixed: with four fixed offsets the network's
-#: output jumped between 0.37 and 1.0 on windows 50 ms apart, and two decisions in a row rarely agreed.
-POSITIVES_PER_CLIP = 5
-POSITIVE_AFTER_S = 0.35
+#: Ends of positive windows after the keyword's end (s), and the spacing of ordinary windows (s). Known
+#: weakness of the shipped checkpoint, trained so: its output jumps (0.37 to 1.0) between windows 50 ms
+#: apart, so two decisions in a row rarely agree; offsets drawn at random are the next thing to try.
+POSITIVE_ENDS_S = (0.02, 0.1, 0.2, 0.3)
 ORDINARY_EVERY_S = 0.1
-#: Decisions in a row the shipped spotter needs (on dev at 1 % false stops: recall 0.58 with 2, 0.58 with 1
-#: but a threshold 0.998 that sits on the edge of the sigmoid, 0.56 with 3).
-CONFIRM = 2
+#: Decisions in a row the shipped spotter needs. On dev at 1 % false stops recall was 0.58 with 1 or 2 and
+#: 0.56 with 3; with 2 the jumpy output (above) missed clean words the network had scored 1.0, so 1.
+CONFIRM = 1
 
 
 def end_frame(t_s: float) -> int:
@@ -51,7 +49,6 @@ def end_frame(t_s: float) -> int:
 
 def windows(clip: Clip) -> tuple[list[np.ndarray], list[float]]:
     feats = log_mel(clip.samples)
-    rng = np.random.default_rng(zlib.crc32(f"{clip.text}|{clip.voice}|{clip.noise}".encode()))
     xs, ys = [], []
 
     def take(t_s: float, label: float) -> None:
@@ -61,13 +58,13 @@ def windows(clip: Clip) -> tuple[list[np.ndarray], list[float]]:
             ys.append(label)
 
     if clip.keyword_end_s is None:
-        t = CONTEXT_FRAMES / FRAME_RATE + float(rng.uniform(0, ORDINARY_EVERY_S))
+        t = CONTEXT_FRAMES / FRAME_RATE
         while t <= len(clip.samples) / SAMPLE_RATE:
             take(t, 0.0)
             t += ORDINARY_EVERY_S
     else:
-        for dt in rng.uniform(0.0, POSITIVE_AFTER_S, POSITIVES_PER_CLIP):
-            take(clip.keyword_end_s + float(dt), 1.0)
+        for dt in POSITIVE_ENDS_S:
+            take(clip.keyword_end_s + dt, 1.0)
         take((clip.keyword_start_s or 0.0) + 0.03, 0.0)
     return xs, ys
 
