@@ -16,6 +16,11 @@ from typing import Any
 
 import pytest
 import schemathesis
+
+# Imported now, at collection, not lazily inside the test: imported deep in a test's stack (about 258
+# frames under pytest and hypothesis), CPython 3.11.7's AST validator raised "SystemError: AST constructor
+# recursion depth mismatch" while pytest rewrote this plugin's modules (seen once in the full suite).
+import schemathesis.specs.openapi.schemas
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given
 from hypothesis import settings as hyp_settings
