@@ -106,10 +106,11 @@ async def sign_report(link: RobotLink, audit: AuditLog, session: Session, signer
             tx.multi()
             tx.set(key, signed.model_dump_json(), ex=link.settings.session_ttl_s)
             tx.xadd(link.names(session.robot_id).reports(signed.department), encode_entry(signed))
-            tx.xadd(audit.stream, audit.fields("report-signed", signer, {
-                "session_id": session.session_id, "report_id": signed.report_id, "plan_id": signed.plan_id,
-                "department": signed.department, "patient_id": signed.patient.patient_id if signed.patient else None,
-                "note": bool(note)}))
+            if audit.enabled:  # the signature's record, in the same transaction as what it records
+                tx.xadd(audit.stream, audit.fields("report-signed", signer, {
+                    "session_id": session.session_id, "report_id": signed.report_id, "plan_id": signed.plan_id,
+                    "department": signed.department,
+                    "patient_id": signed.patient.patient_id if signed.patient else None, "note": bool(note)}))
             await tx.execute()
         except redis.WatchError:  # someone signed between our read and our write
             done = await signed_report(link, session)

@@ -75,20 +75,28 @@ def ordinary_sentences(data_dir: Path | None, splits: tuple[str, ...], extra: li
     return sorted({r["instruction"] for r in rows if is_ordinary(r["instruction"])}) + list(extra)
 
 
-def clip_scores(net: StopNet, clips: list[Clip], confirm: int = 2) -> list[tuple[float, float]]:
+def decisions(net: StopNet, samples: np.ndarray) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """The spotter's decisions over a whole clip at once (what streaming it would give): the end frame of
+    each window, the windows, and the stop probability of each. Call under ``torch.inference_mode``."""
+    feats = log_mel(samples)
+    ends = list(range(CONTEXT_FRAMES, len(feats) + 1, round(HOP_S * FRAME_RATE)))
+    if not ends:
+        return [], np.zeros((0, CONTEXT_FRAMES, feats.shape[1]), np.float32), np.zeros(0, np.float32)
+    x = np.stack([normalise(feats[e - CONTEXT_FRAMES:e]) for e in ends])
+    return ends, x, torch.sigmoid(net(torch.from_numpy(x))).numpy()
+
+
+def clip_scores(net: StopNet, clips: list[Clip], confirm: int = CONFIRM) -> list[tuple[float, float]]:
     """Per clip: (highest stop probability from the keyword's start on, highest before it); for an
     ordinary clip the first is over the whole clip and the second is 0."""
     out = []
     net.eval()
     with torch.inference_mode():
         for clip in clips:
-            feats = log_mel(clip.samples)
-            ends = list(range(CONTEXT_FRAMES, len(feats) + 1, round(HOP_S * FRAME_RATE)))
+            ends, _x, p = decisions(net, clip.samples)
             if not ends:
                 out.append((0.0, 0.0))
                 continue
-            x = torch.from_numpy(np.stack([normalise(feats[e - CONTEXT_FRAMES:e]) for e in ends]))
-            p = torch.sigmoid(net(x)).numpy()
             if confirm > 1 and len(p) >= confirm:  # the spotter fires on ``confirm`` decisions in a row
                 p = np.min(np.lib.stride_tricks.sliding_window_view(p, confirm), axis=1)
                 ends = ends[confirm - 1:]
@@ -116,21 +124,15 @@ def choose_threshold(scores: list[tuple[float, float]], clips: list[Clip], max_f
     return {"threshold": round(threshold, 6), "recall": round(recall, 4), "false_stops": round(fa, 4)}
 
 
-def mine_hard_negatives(net: StopNet, clips: list[Clip], floor: float = 0.3, every: int = 5) -> list[np.ndarray]:
-    """Windows of ordinary training clips (every ``every`` frames) the network calls a stop above ``floor``."""
+def mine_hard_negatives(net: StopNet, clips: list[Clip], floor: float = 0.3) -> list[np.ndarray]:
+    """Windows of ordinary training clips (at the spotter's decisions) the network calls a stop above ``floor``."""
     out: list[np.ndarray] = []
     net.eval()
     with torch.inference_mode():
         for clip in clips:
-            if clip.keyword_end_s is not None:
-                continue
-            feats = log_mel(clip.samples)
-            ends = list(range(CONTEXT_FRAMES, len(feats) + 1, every))
-            if not ends:
-                continue
-            x = np.stack([normalise(feats[e - CONTEXT_FRAMES:e]) for e in ends])
-            p = torch.sigmoid(net(torch.from_numpy(x))).numpy()
-            out.extend(x[p >= floor])
+            if clip.keyword_end_s is None:
+                _ends, x, p = decisions(net, clip.samples)
+                out.extend(x[p >= floor])
     return out
 
 
